@@ -1,0 +1,14 @@
+"""GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline, vectorized over trajectories.
+
+    from gaps import Config, train
+    result = train(Config(env="lqr1d", algo="gaps", iterations=300, seed=0))
+
+The algorithm emits typed events (`gaps.events`) to a `Recorder`; it does no file I/O and
+prints nothing.
+"""
+
+from .config import Config, ConfigError
+from .events import ListRecorder, NullRecorder, Recorder
+from .train import TrainingDiverged, TrainResult, train
+
+__all__ = ["Config", "ConfigError", "ListRecorder", "NullRecorder", "Recorder", "TrainResult", "TrainingDiverged", "train"]

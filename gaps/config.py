@@ -1,0 +1,128 @@
+"""The run configuration: one typed dataclass that is also the command line.
+
+Fields left as None are filled from the environment's preset (`Config.resolved`), so the
+recorded config is always fully explicit. Each field's help text is what `gaps train --help`
+shows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from .envs import UnknownEnvironment, env_preset, make_env
+from .gpomdp import BASELINES, ESTIMATORS
+from .optim import OPTIMIZERS
+
+ALGORITHMS = ("gaps", "gpomdp")
+AXIS_ORDERS = ("round-robin", "shuffle")
+
+
+class ConfigError(ValueError):
+    """An invalid setting; the message is one line meant for the user."""
+
+
+def _opt(default, help: str, choices=None):
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+@dataclass(frozen=True)
+class Config:
+    env: str = _opt("lqr1d", "environment: lqr1d, lqr2d, lqr<k>d (any k), two-state")
+    algo: str = _opt("gaps", "algorithm: gaps (piecewise-constant policy, adaptive partition) or "
+                     "gpomdp (linear Gaussian policy, fixed space)", ALGORITHMS)
+    iterations: int = _opt(300, "number of policy-gradient iterations (one batch each)")
+    batch: int = _opt(100, "trajectories per iteration (N)")
+    horizon: int | None = _opt(None, "steps per trajectory (H); default: the environment's preset")
+    gamma: float | None = _opt(None, "discount factor; default: the environment's preset")
+    sigma: float = _opt(math.sqrt(0.1), "standard deviation of the Gaussian policy noise; the default "
+                        "is sigma^2 = 0.1 as in the paper's text (its public code used sigma = 0.1)")
+    estimator: str = _opt("gpomdp", "gradient estimator (eq. 2)", ESTIMATORS)
+    baseline: str = _opt("optimal", "baseline: optimal per-step, per-component (eq. 39) or none", BASELINES)
+    optimizer: str | None = _opt(None, "adam or constant step; default: the environment's preset", OPTIMIZERS)
+    step_size: float | None = _opt(None, "step size eta (Adam's learning rate); default: the preset")
+    adam_beta1: float = _opt(0.9, "Adam first-moment decay")
+    adam_beta2: float = _opt(0.999, "Adam second-moment decay")
+    adam_eps: float = _opt(1e-8, "Adam epsilon")
+    alpha: float = _opt(0.05, "significance level of the split test (Rayleigh test and the "
+                        "100(1-alpha) percent confidence interval of the mean angle)")
+    candidates: int = _opt(50, "split-point candidates sampled per split search")
+    min_angles: int = _opt(10, "minimum trajectories visiting both sides of a candidate for it to be tested")
+    max_splits: int | None = _opt(None, "maximum number of expansions (default: unlimited)")
+    expansion_retries: int = _opt(0, "failed expansion attempts tolerated before expansion stops for good; "
+                                  "0 is Algorithm 1 (stop at the first attempt where no region has a valid "
+                                  "split). After a failure the convergence window restarts, so a retry uses "
+                                  "fresh batches")
+    axis_order: str = _opt("round-robin", "split axis order: round-robin (epoch e tries axis e mod dS "
+                           "first, then the others) or shuffle (a random order per search)", AXIS_ORDERS)
+    convergence_window: int = _opt(10, "iterations W of the convergence test; also the minimum epoch length")
+    convergence_threshold: float = _opt(1.0, "converged when |mean gradient over W iterations|^2 <= "
+                                        "threshold x its noise variance (see gaps.convergence)")
+    max_epoch_iterations: int | None = _opt(None, "attempt an expansion after this many iterations of an "
+                                            "epoch even if not converged (default: never)")
+    seed: int = _opt(0, "seed of the run's numpy SeedSequence")
+
+    def resolved(self) -> "Config":
+        """A copy with every None filled from the environment preset; validates first."""
+        self.validate()
+        preset = env_preset(self.env)
+        if self.algo == "gaps":
+            optimizer, step = preset.gaps_optimizer, preset.gaps_step
+        else:
+            optimizer, step = "adam", preset.gpomdp_step
+        return replace(
+            self,
+            horizon=preset.horizon if self.horizon is None else self.horizon,
+            gamma=preset.gamma if self.gamma is None else self.gamma,
+            optimizer=optimizer if self.optimizer is None else self.optimizer,
+            step_size=step if self.step_size is None else self.step_size,
+        )
+
+    def validate(self) -> None:
+        """Raise ConfigError with one readable line for the first invalid setting."""
+        try:
+            env = make_env(self.env)
+        except UnknownEnvironment as e:
+            raise ConfigError(str(e)) from None
+        for f in fields(self):
+            choices = f.metadata.get("choices")
+            value = getattr(self, f.name)
+            if choices and value is not None and value not in choices:
+                raise ConfigError(f"{f.name} must be one of {', '.join(choices)}; got {value!r}")
+        checks = [
+            (self.iterations >= 1, f"iterations must be >= 1; got {self.iterations}"),
+            (self.batch >= 2, f"batch (N) must be >= 2; got {self.batch}"),
+            (self.horizon is None or self.horizon >= 1, f"horizon (H) must be >= 1; got {self.horizon}"),
+            (self.gamma is None or 0 < self.gamma <= 1, f"gamma must be in (0, 1]; got {self.gamma}"),
+            (self.sigma > 0 and math.isfinite(self.sigma), f"sigma must be > 0; got {self.sigma}"),
+            (self.step_size is None or (self.step_size > 0 and math.isfinite(self.step_size)),
+             f"step size must be > 0; got {self.step_size}"),
+            (0 <= self.adam_beta1 < 1 and 0 <= self.adam_beta2 < 1, "Adam betas must be in [0, 1)"),
+            (self.adam_eps > 0, f"adam_eps must be > 0; got {self.adam_eps}"),
+            (0 < self.alpha < 1, f"alpha must be in (0, 1); got {self.alpha}"),
+            (self.candidates >= 1, f"candidates must be >= 1; got {self.candidates}"),
+            (self.min_angles >= 2, f"min_angles must be >= 2; got {self.min_angles}"),
+            (self.max_splits is None or self.max_splits >= 0, f"max_splits must be >= 0; got {self.max_splits}"),
+            (self.expansion_retries >= 0, f"expansion_retries must be >= 0; got {self.expansion_retries}"),
+            (self.convergence_window >= 2, f"convergence_window must be >= 2; got {self.convergence_window}"),
+            (self.convergence_threshold > 0, f"convergence_threshold must be > 0; got {self.convergence_threshold}"),
+            (self.max_epoch_iterations is None or self.max_epoch_iterations >= 1,
+             f"max_epoch_iterations must be >= 1; got {self.max_epoch_iterations}"),
+            (self.seed >= 0, f"seed must be >= 0; got {self.seed}"),
+            (not (env.discrete_actions and self.algo == "gpomdp"),
+             f"{self.env} has discrete actions; the linear Gaussian policy of gpomdp needs continuous ones (use --algo gaps)"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "Config":
+        known = {f.name for f in fields(Config)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown config fields: {', '.join(sorted(unknown))}")
+        return Config(**d)

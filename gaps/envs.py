@@ -1,0 +1,149 @@
+"""Batched environments: N episodes stepped at once.
+
+Every environment has the same small interface (`BatchEnv`): `reset(n, rng)` draws n start
+states, `step(actions, rng)` advances all n episodes and returns next states, rewards
+and a `terminated` mask. Rewards are computed on the state *before* the transition, as in the
+paper's environments. Episodes that terminated keep being stepped by the caller with
+arbitrary actions; `gaps.rollout` masks those steps out with its `alive` array.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+class BatchEnv(Protocol):
+    """What `gaps.rollout` needs from an environment."""
+
+    name: str
+    state_dim: int
+    action_dim: int
+    discrete_actions: int  # 0 for continuous actions, else the number of discrete actions
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Start n episodes; returns states of shape (n, state_dim)."""
+        ...
+
+    def step(
+        self, actions: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply actions (n, action_dim); returns (next_states (n, dS), rewards (n,), terminated (n,))."""
+        ...
+
+
+@dataclass
+class LQR:
+    """Linear-quadratic regulator as in the research group's public code.
+
+    s' = A s + B a, reward -(s'Qs + a'Ra) on the state before the transition, no noise, no
+    clipping, s0 ~ U[-s0_bound, s0_bound]^d, episodes of exactly H steps.
+    """
+
+    state_dim: int = 1
+    A: np.ndarray = field(default=None)  # type: ignore[assignment]
+    B: np.ndarray = field(default=None)  # type: ignore[assignment]
+    Q: np.ndarray = field(default=None)  # type: ignore[assignment]
+    R: np.ndarray = field(default=None)  # type: ignore[assignment]
+    s0_bound: float = 5.0
+    discrete_actions: int = 0
+
+    def __post_init__(self) -> None:
+        d = self.state_dim
+        eye = np.eye(d)
+        self.A = 0.9 * eye if self.A is None else np.asarray(self.A, dtype=float)
+        self.B = 0.9 * eye if self.B is None else np.asarray(self.B, dtype=float)
+        self.Q = eye if self.Q is None else np.asarray(self.Q, dtype=float)
+        self.R = eye if self.R is None else np.asarray(self.R, dtype=float)
+        self.action_dim = self.B.shape[1]
+        self.name = f"lqr{d}d"
+        self._state: np.ndarray | None = None
+
+    @property
+    def s0_mean(self) -> np.ndarray:
+        return np.zeros(self.state_dim)
+
+    @property
+    def s0_cov(self) -> np.ndarray:
+        # Variance of U[-b, b] is (2b)^2 / 12.
+        return np.eye(self.state_dim) * (2 * self.s0_bound) ** 2 / 12.0
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._state = rng.uniform(-self.s0_bound, self.s0_bound, size=(n, self.state_dim))
+        return self._state.copy()
+
+    def step(self, actions, rng):
+        s = self._state
+        # Row-vector form: s' = s A' + a B'; reward uses s and a before the transition.
+        rewards = -(np.einsum("ni,ij,nj->n", s, self.Q, s) + np.einsum("ni,ij,nj->n", actions, self.R, actions))
+        self._state = s @ self.A.T + actions @ self.B.T
+        return self._state.copy(), rewards, np.zeros(len(s), dtype=bool)
+
+
+@dataclass
+class TwoState:
+    """The paper's section-5 example: two states, two actions, one-step episodes, gamma = 1.
+
+    States are encoded as the scalar 0.0 (s1) and 1.0 (s2); actions as the index 0 (a1) or
+    1 (a2). r(s1, a1) = r(s2, a2) = +1, r(s1, a2) = r(s2, a1) = -1, so with a policy that
+    cannot tell the states apart the expected return is 0 for every parameter (eq. 8).
+    The final state repeats the start state: the episode ends after its only step.
+    """
+
+    name: str = "two-state"
+    state_dim: int = 1
+    action_dim: int = 1
+    discrete_actions: int = 2
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._state = rng.integers(0, 2, size=(n, 1)).astype(float)
+        return self._state.copy()
+
+    def step(self, actions, rng):
+        s = self._state[:, 0]
+        a = actions[:, 0]
+        rewards = np.where(s == a, 1.0, -1.0)
+        return self._state.copy(), rewards, np.ones(len(s), dtype=bool)
+
+
+@dataclass(frozen=True)
+class EnvPreset:
+    """Paper settings for one task (section 6 and appendix C, gamma from the public scripts)."""
+
+    horizon: int
+    gamma: float
+    gpomdp_step: float  # appendix C table 3a, Adam
+    gaps_step: float
+    gaps_optimizer: str
+
+
+_LQR_PRESET = EnvPreset(horizon=10, gamma=0.9, gpomdp_step=0.01, gaps_step=0.01, gaps_optimizer="adam")
+_TWO_STATE_PRESET = EnvPreset(horizon=1, gamma=1.0, gpomdp_step=0.1, gaps_step=0.1, gaps_optimizer="constant")
+
+ENV_NAMES = ("lqr1d", "lqr2d", "lqr<k>d", "two-state")
+_LQR_NAME = re.compile(r"^lqr([1-9][0-9]*)d$")
+
+
+class UnknownEnvironment(ValueError):
+    pass
+
+
+def make_env(name: str) -> BatchEnv:
+    """Build an environment by name: 'lqr1d', 'lqr2d', any 'lqr<k>d', or 'two-state'."""
+    m = _LQR_NAME.match(name)
+    if m:
+        return LQR(state_dim=int(m.group(1)))
+    if name == "two-state":
+        return TwoState()
+    raise UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
+
+
+def env_preset(name: str) -> EnvPreset:
+    if _LQR_NAME.match(name):
+        return _LQR_PRESET
+    if name == "two-state":
+        return _TWO_STATE_PRESET
+    raise UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")

@@ -1,0 +1,81 @@
+"""Exact expected return of a linear Gaussian policy on `LQR`, and the best such policy.
+
+Used as ground truth for the Monte Carlo estimators: with a_t = K s_t + sigma eps_t the
+state stays an affine image of s0 plus Gaussian noise, so its mean and covariance obey
+closed recursions and J needs no sampling.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+
+from gaps.envs import LQR
+
+
+def _as_gain(env: LQR, K) -> np.ndarray:
+    """Accept K as (dA, dS) or flat, so the optimizer's flat vector can be passed directly."""
+    K = np.asarray(K, dtype=float)
+    shape = (env.action_dim, env.state_dim)
+    if K.size != shape[0] * shape[1]:
+        raise ValueError(f"K has {K.size} entries, expected shape {shape}")
+    return K.reshape(shape)
+
+
+def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float) -> float:
+    """Exact J = sum_{t<H} gamma^t E[r_t], from the propagated state mean m_t and covariance S_t.
+
+    Rewards are on the state before the transition, matching `LQR.step`.
+    """
+    K = _as_gain(env, K)
+    F = env.A + env.B @ K
+    noise = sigma**2 * env.B @ env.B.T
+    action_noise = sigma**2 * np.trace(env.R)
+    m, S = env.s0_mean.astype(float), env.s0_cov.astype(float)
+    J = 0.0
+    for t in range(horizon):
+        Km = K @ m
+        r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + Km @ env.R @ Km) - action_noise
+        J += gamma**t * r
+        m, S = F @ m, F @ S @ F.T + noise
+    return float(J)
+
+
+def expected_return_grad(env: LQR, K, sigma: float, horizon: int, gamma: float) -> np.ndarray:
+    """Analytic dJ/dK, shape (dA, dS), by a backward (adjoint) pass, for an accurate optimizer.
+
+    With second moments P_t = S_t + m_t m_t' (P_{t+1} = F P_t F' + sigma^2 BB') and
+    M = Q + K'RK, J = -sum_t gamma^t (tr(M P_t) + sigma^2 tr R). The adjoint
+    L_t = gamma^t M + F' L_{t+1} F gives dJ/dK = -sum_t 2 (gamma^t R K + B' L_{t+1} F) P_t.
+    """
+    K = _as_gain(env, K)
+    F = env.A + env.B @ K
+    M = env.Q + K.T @ env.R @ K
+    noise = sigma**2 * env.B @ env.B.T
+    m = env.s0_mean.astype(float)
+    P = [env.s0_cov.astype(float) + np.outer(m, m)]
+    for _ in range(horizon - 1):
+        P.append(F @ P[-1] @ F.T + noise)
+    grad = np.zeros_like(K)
+    L_next = np.zeros_like(M)  # L_{t+1}; zero past the horizon
+    for t in reversed(range(horizon)):
+        grad -= 2.0 * (gamma**t * env.R @ K + env.B.T @ L_next @ F) @ P[t]
+        L_next = gamma**t * M + F.T @ L_next @ F
+    return grad
+
+
+def best_linear_policy(env: LQR, sigma: float, horizon: int, gamma: float) -> tuple[np.ndarray, float]:
+    """The gain K* maximizing `expected_return` and J(K*): the optimum a linear policy can reach.
+
+    BFGS from K = 0 with the analytic gradient; J is smooth in K, so this converges to ~1e-12.
+    """
+    shape = (env.action_dim, env.state_dim)
+    res = minimize(
+        lambda k: -expected_return(env, k, sigma, horizon, gamma),
+        np.zeros(shape[0] * shape[1]),
+        jac=lambda k: -expected_return_grad(env, k, sigma, horizon, gamma).ravel(),
+        method="BFGS",
+        options={"gtol": 1e-10, "maxiter": 10_000},
+    )
+    K = res.x.reshape(shape)
+    return K, expected_return(env, K, sigma, horizon, gamma)

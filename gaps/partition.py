@@ -1,0 +1,130 @@
+"""Axis-aligned binary partition of the state space (the regions of Definition 1).
+
+Stored as flat node arrays so that it can be copied, compared and recorded as arrays:
+
+* ``axis[n]``      split axis of internal node n, -1 for a leaf;
+* ``threshold[n]`` split value; a state goes LEFT when ``s[axis] <= threshold``;
+* ``left[n]``, ``right[n]`` child node indices (-1 for a leaf);
+* ``region[n]``    region index of leaf n (the row of the policy's parameter array), -1 inside.
+
+Regions are therefore half-open boxes ``low < s <= high`` (with -inf / +inf at the edges).
+Splitting region m keeps index m for the left child and appends the right child as region M,
+so the parameter array grows by one row at the end and earlier rows keep their meaning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Partition:
+    state_dim: int
+    axis: np.ndarray
+    threshold: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    region: np.ndarray
+
+    @staticmethod
+    def whole_space(state_dim: int) -> "Partition":
+        """One region covering the whole state space."""
+        return Partition(
+            state_dim=state_dim,
+            axis=np.array([-1], dtype=np.int64),
+            threshold=np.array([np.nan]),
+            left=np.array([-1], dtype=np.int64),
+            right=np.array([-1], dtype=np.int64),
+            region=np.array([0], dtype=np.int64),
+        )
+
+    @property
+    def n_regions(self) -> int:
+        return int((self.region >= 0).sum())
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.axis)
+
+    def leaf_of_region(self, m: int) -> int:
+        return int(np.flatnonzero(self.region == m)[0])
+
+    def locate(self, states: np.ndarray) -> np.ndarray:
+        """Region index of every state; states (..., dS) -> (...) int64.
+
+        Walks all states down the tree together, one tree level per numpy step, using each
+        node's own split axis.
+        """
+        flat = states.reshape(-1, self.state_dim)
+        node = np.zeros(len(flat), dtype=np.int64)
+        if self.n_nodes > 1:
+            rows = np.arange(len(flat))
+            inside = self.axis[node] >= 0
+            while inside.any():
+                ax = self.axis[node]
+                value = flat[rows, np.maximum(ax, 0)]
+                go_left = value <= self.threshold[node]
+                child = np.where(go_left, self.left[node], self.right[node])
+                node = np.where(inside, child, node)
+                inside = self.axis[node] >= 0
+        return self.region[node].reshape(states.shape[:-1])
+
+    def split(self, region: int, axis: int, threshold: float) -> "Partition":
+        """A new partition with `region` split at ``s[axis] <= threshold``."""
+        if not 0 <= axis < self.state_dim:
+            raise ValueError(f"axis {axis} outside 0..{self.state_dim - 1}")
+        n = self.leaf_of_region(region)
+        low, high = self.boxes()
+        if not low[region, axis] < threshold < high[region, axis]:
+            raise ValueError(f"threshold {threshold} not inside region {region} on axis {axis}")
+        n_left, n_right = self.n_nodes, self.n_nodes + 1
+        new_region = self.n_regions
+        axis_a = np.append(self.axis, [-1, -1])
+        axis_a[n] = axis
+        thr = np.append(self.threshold, [np.nan, np.nan])
+        thr[n] = threshold
+        left = np.append(self.left, [-1, -1])
+        left[n] = n_left
+        right = np.append(self.right, [-1, -1])
+        right[n] = n_right
+        reg = np.append(self.region, [region, new_region])
+        reg[n] = -1
+        return Partition(self.state_dim, axis_a, thr, left, right, reg)
+
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high), each (M, dS): region m is ``low[m] < s <= high[m]``."""
+        m = self.n_regions
+        low = np.full((m, self.state_dim), -np.inf)
+        high = np.full((m, self.state_dim), np.inf)
+        # Depth-first walk over nodes (the tree is small; this is not on a per-sample path).
+        stack = [(0, np.full(self.state_dim, -np.inf), np.full(self.state_dim, np.inf))]
+        while stack:
+            n, lo, hi = stack.pop()
+            if self.axis[n] < 0:
+                low[self.region[n]], high[self.region[n]] = lo, hi
+                continue
+            ax, c = self.axis[n], self.threshold[n]
+            hi_left = hi.copy()
+            hi_left[ax] = c
+            lo_right = lo.copy()
+            lo_right[ax] = c
+            stack.append((self.left[n], lo, hi_left))
+            stack.append((self.right[n], lo_right, hi))
+        return low, high
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "axis": self.axis,
+            "threshold": self.threshold,
+            "left": self.left,
+            "right": self.right,
+            "region": self.region,
+        }
+
+    def equals(self, other: "Partition") -> bool:
+        return self.state_dim == other.state_dim and all(
+            np.array_equal(a, b, equal_nan=True)
+            for a, b in zip(self.as_arrays().values(), other.as_arrays().values())
+        )

@@ -1,0 +1,245 @@
+"""GAPS (Algorithms 1-2) and the GPOMDP baseline, top to bottom.
+
+One loop serves both algorithms; GPOMDP is the same loop with a linear policy and no
+expansions. Each iteration:
+
+1. roll out N trajectories with the current policy (randomness from
+   SeedSequence(seed, spawn_key=(k, 0)), so any iteration's batch can be drawn again alone);
+2. estimate the gradient (per step, per trajectory, mean) with GPOMDP and its baseline;
+3. GAPS only: if the epoch has converged (`gaps.convergence`), try to expand: regions in
+   descending order of gradient variance, for each region the axes in the configured order,
+   for each (region, axis) a split search over sampled candidates (`gaps.split_search`);
+   the first search with a valid candidate splits its region. Parameters are replicated, the
+   optimizer state grows, and this iteration's update uses the post-split gradient computed
+   from the same samples (Lemma 3.1), which is the one step of Algorithm 2, line 13.
+   If no region yields a valid split, expansion stops for the rest of the run (Algorithm 1,
+   line 10), and the run goes on optimizing the final space; `expansion_retries` > 0
+   tolerates that many failed attempts, each retried after a fresh convergence window;
+4. one optimizer step; events go to the recorder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+from .convergence import ConvergenceTest
+from .envs import make_env
+from .events import (
+    IterationDone,
+    NullRecorder,
+    Recorder,
+    RunFinished,
+    RunStarted,
+    SplitApplied,
+    SplitSearched,
+    SplitTestSettings,
+)
+from .gpomdp import estimate_gradient
+from .optim import make_optimizer
+from .partition import Partition
+from .policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
+from .rollout import rollout
+from .split_search import evaluate_candidates, region_steps, region_variances, sample_candidates
+
+ROLLOUT_STREAM, SEARCH_STREAM = 0, 1
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite return or gradient; the message names the iteration."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    config: Config
+    policy: LinearGaussian | PiecewisePolicy
+    J: np.ndarray  # (iterations,) batch mean return per iteration
+    n_splits: int
+    split_iterations: list[int]
+    reason: str
+    expansion_stopped: str
+
+
+def iteration_rng(seed: int, iteration: int, stream: int) -> np.random.Generator:
+    """The generator of one iteration's rollouts (stream 0) or split searches (stream 1)."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(iteration, stream))))
+
+
+def initial_policy(config: Config, env) -> LinearGaussian | PiecewisePolicy:
+    """theta = 0: K = 0 for GPOMDP, one region with mean 0 (or logit 0) for GAPS."""
+    if config.algo == "gpomdp":
+        return LinearGaussian(np.zeros((env.action_dim, env.state_dim)), config.sigma)
+    base = Softmax(env.discrete_actions) if env.discrete_actions else GaussianMean(env.action_dim, config.sigma)
+    return PiecewisePolicy(Partition.whole_space(env.state_dim), np.zeros((1, base.n_params)), base)
+
+
+def axis_order(config: Config, epoch: int, state_dim: int, rng: np.random.Generator) -> list[int]:
+    """Round-robin: epoch e tries axis e mod dS first, then the others; or a random order."""
+    if config.axis_order == "shuffle":
+        return [int(a) for a in rng.permutation(state_dim)]
+    return [(epoch + j) % state_dim for j in range(state_dim)]
+
+
+def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
+    """Train with `config`; events go to `recorder`. Raises ConfigError, TrainingDiverged."""
+    config = config.resolved()
+    recorder = recorder or NullRecorder()
+    env = make_env(config.env)
+    policy = initial_policy(config, env)
+    p = policy.params_per_region
+    optimizer = make_optimizer(
+        config.optimizer, config.step_size, policy.n_params, config.adam_beta1, config.adam_beta2, config.adam_eps
+    )
+    settings = SplitTestSettings(config.alpha, config.candidates, config.min_angles)
+    convergence = ConvergenceTest(config.convergence_window, config.convergence_threshold)
+    recorder.record(
+        RunStarted(
+            config=config,
+            env_name=env.name,
+            state_dim=env.state_dim,
+            action_dim=env.action_dim,
+            discrete_actions=env.discrete_actions,
+            policy_kind=policy.kind,
+            base_family=policy.base.kind if isinstance(policy, PiecewisePolicy) else "linear",
+            params_per_region=p,
+            initial_params=policy.params.copy(),
+            partition=getattr(policy, "partition", None),
+            split_test=settings,
+        )
+    )
+
+    returns_history: list[float] = []
+    split_iterations: list[int] = []
+    epoch, since = 0, 0  # since: first iteration of the current convergence window
+    failures = 0  # expansion attempts that found no valid split
+    expanding = config.algo == "gaps" and (config.max_splits is None or config.max_splits > 0)
+    expansion_stopped = ""
+    reason, message = "iterations", ""
+    k = 0
+    try:
+        for k in range(config.iterations):
+            batch = rollout(env, policy, config.batch, config.horizon, iteration_rng(config.seed, k, ROLLOUT_STREAM))
+            scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
+            grad = estimate_gradient(scores, batch.rewards, batch.alive, config.gamma, config.estimator, config.baseline)
+            returns = batch.returns(config.gamma)
+            J = float(returns.mean())
+            if not (np.isfinite(J) and np.isfinite(grad.mean).all()):
+                reason = "diverged"
+                message = f"iteration {k}: non-finite {'return' if not np.isfinite(J) else 'gradient'}; stopping"
+                raise TrainingDiverged(message)
+            stat = convergence.update(grad.mean, grad.per_trajectory)
+
+            params_before = policy.params.copy()
+            n_regions_before, acting_epoch = policy.n_regions, epoch
+            grad_applied = grad.mean
+            due = convergence.converged() or (
+                config.max_epoch_iterations is not None and k - since + 1 >= config.max_epoch_iterations
+            )
+            if expanding and due:
+                split = expand(policy, batch, grad, config, settings, epoch, k, p, recorder)
+                if split is None:
+                    failures, since = failures + 1, k + 1
+                    convergence.reset()
+                    if failures > config.expansion_retries:
+                        expanding, expansion_stopped = False, "no valid split"
+                else:
+                    result, grad_applied, policy = split
+                    optimizer.grow(np.arange(result.region * p, (result.region + 1) * p))
+                    epoch, since = epoch + 1, k + 1
+                    split_iterations.append(k)
+                    convergence.reset()
+                    recorder.record(
+                        SplitApplied(
+                            iteration=k,
+                            new_epoch=epoch,
+                            region=result.region,
+                            new_region=policy.partition.n_regions - 1,
+                            axis=result.axis,
+                            threshold=result.threshold,
+                            partition=policy.partition,
+                            params_replicated=policy.params.copy(),
+                            grad_left=result.grad_left,
+                            grad_right=result.grad_right,
+                        )
+                    )
+                    if config.max_splits is not None and len(split_iterations) >= config.max_splits:
+                        expanding, expansion_stopped = False, "max splits"
+
+            params_after = optimizer.step(policy.params, grad_applied)
+            policy = policy.with_params(params_after)
+            returns_history.append(J)
+            recorder.record(
+                IterationDone(
+                    iteration=k,
+                    epoch=acting_epoch,
+                    seed_spawn_key=(k, ROLLOUT_STREAM),
+                    batch=batch,
+                    grad_mean=grad.mean,
+                    grad_per_trajectory=grad.per_trajectory,
+                    baseline=grad.baseline,
+                    params_before=params_before,
+                    grad_applied=grad_applied,
+                    params_after=params_after.copy(),
+                    optimizer_state=optimizer.state(),
+                    J=J,
+                    J_stderr=float(returns.std(ddof=1) / np.sqrt(len(returns))),
+                    grad_norm=float(np.linalg.norm(grad.mean)),
+                    convergence_statistic=stat,
+                    n_regions_before=n_regions_before,
+                    n_regions_after=policy.n_regions,
+                    step_size=config.step_size,
+                )
+            )
+    except TrainingDiverged:
+        raise
+    except KeyboardInterrupt:
+        reason, message = "interrupted", f"interrupted during iteration {k}"
+        raise
+    except Exception as e:
+        reason, message = "error", f"iteration {k}: {type(e).__name__}: {e}"
+        raise
+    finally:
+        recorder.record(
+            RunFinished(
+                reason=reason,
+                iterations=len(returns_history),
+                n_splits=len(split_iterations),
+                expansion_stopped=expansion_stopped,
+                final_params=policy.params.copy(),
+                partition=getattr(policy, "partition", None),
+                final_J=returns_history[-1] if returns_history else float("nan"),
+                message=message,
+            )
+        )
+    return TrainResult(
+        config, policy, np.array(returns_history), len(split_iterations), split_iterations, reason, expansion_stopped
+    )
+
+
+def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch: int, k: int, p: int, recorder):
+    """Algorithm 1 lines 3-8 with Algorithm 2: the first valid split over ranked regions and axes.
+
+    Returns (search result, post-split gradient, expanded policy), or None if nothing is valid.
+    """
+    m = policy.partition.n_regions
+    variances = region_variances(grad.per_trajectory, m, p)
+    rng = iteration_rng(config.seed, k, SEARCH_STREAM)
+    attempt = 0
+    for rank, region in enumerate(np.argsort(-variances, kind="stable")):
+        region = int(region)
+        in_region = region_steps(batch, region)
+        for axis in axis_order(config, epoch, policy.partition.state_dim, rng):
+            steps = sample_candidates(in_region, config.gamma, config.candidates, rng)
+            result = evaluate_candidates(
+                batch, grad.step_terms, region, p, axis, steps, config.alpha, config.min_angles
+            )
+            recorder.record(SplitSearched(k, epoch, attempt, rank, float(variances[region]), result, settings))
+            attempt += 1
+            if result.found:
+                new_policy = policy.split(region, axis, result.threshold)
+                post = grad.mean.copy()
+                post[region * p : (region + 1) * p] = result.grad_left
+                return result, np.concatenate([post, result.grad_right]), new_policy
+    return None

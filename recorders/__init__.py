@@ -1,0 +1,1 @@
+"""MCAP and Rerun sinks for training events (see issue: train-and-record)."""

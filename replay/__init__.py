@@ -1,0 +1,1 @@
+"""Reading recordings back (rebuild policies, re-check splits)."""
