@@ -31,7 +31,7 @@ class Config:
     env: str = _opt("lqr1d", "environment: lqr1d, lqr2d, lqr<k>d (any k), two-state")
     algo: str = _opt("gaps", "algorithm: gaps (piecewise-constant policy, adaptive partition) or "
                      "gpomdp (linear Gaussian policy, fixed space)", ALGORITHMS)
-    iterations: int = _opt(300, "number of policy-gradient iterations (one batch each)")
+    iterations: int | None = _opt(None, "number of policy-gradient iterations, one batch each; default: the preset")
     batch: int = _opt(100, "trajectories per iteration (N)")
     horizon: int | None = _opt(None, "steps per trajectory (H); default: the environment's preset")
     gamma: float | None = _opt(None, "discount factor; default: the environment's preset")
@@ -72,6 +72,7 @@ class Config:
             optimizer, step = "adam", preset.gpomdp_step
         return replace(
             self,
+            iterations=preset.iterations if self.iterations is None else self.iterations,
             horizon=preset.horizon if self.horizon is None else self.horizon,
             gamma=preset.gamma if self.gamma is None else self.gamma,
             optimizer=optimizer if self.optimizer is None else self.optimizer,
@@ -90,7 +91,7 @@ class Config:
             if choices and value is not None and value not in choices:
                 raise ConfigError(f"{f.name} must be one of {', '.join(choices)}; got {value!r}")
         checks = [
-            (self.iterations >= 1, f"iterations must be >= 1; got {self.iterations}"),
+            (self.iterations is None or self.iterations >= 1, f"iterations must be >= 1; got {self.iterations}"),
             (self.batch >= 2, f"batch (N) must be >= 2; got {self.batch}"),
             (self.horizon is None or self.horizon >= 1, f"horizon (H) must be >= 1; got {self.horizon}"),
             (self.gamma is None or 0 < self.gamma <= 1, f"gamma must be in (0, 1]; got {self.gamma}"),

@@ -58,7 +58,12 @@ class LQR:
         self.B = 0.9 * eye if self.B is None else np.asarray(self.B, dtype=float)
         self.Q = eye if self.Q is None else np.asarray(self.Q, dtype=float)
         self.R = eye if self.R is None else np.asarray(self.R, dtype=float)
-        self.action_dim = self.B.shape[1]
+        self.action_dim = self.B.shape[1] if self.B.ndim == 2 else -1
+        expected = {"A": (d, d), "B": (d, self.action_dim), "Q": (d, d), "R": (self.action_dim, self.action_dim)}
+        for key, shape in expected.items():
+            if getattr(self, key).shape != shape or self.action_dim < 1:
+                raise ValueError(f"LQR matrix {key} has shape {getattr(self, key).shape}; expected {shape} "
+                                 f"for state_dim {d}")
         self.name = f"lqr{d}d"
         self._state: np.ndarray | None = None
 
@@ -113,15 +118,17 @@ class TwoState:
 class EnvPreset:
     """Paper settings for one task (section 6 and appendix C, gamma from the public scripts)."""
 
+    iterations: int  # appendix C table 2 ("Epoch")
     horizon: int
     gamma: float
-    gpomdp_step: float  # appendix C table 3a, Adam
-    gaps_step: float
+    gpomdp_step: float  # appendix C table 3a (GPOMDP always uses Adam there)
+    gaps_step: float  # table 3b
     gaps_optimizer: str
 
 
-_LQR_PRESET = EnvPreset(horizon=10, gamma=0.9, gpomdp_step=0.01, gaps_step=0.01, gaps_optimizer="adam")
-_TWO_STATE_PRESET = EnvPreset(horizon=1, gamma=1.0, gpomdp_step=0.1, gaps_step=0.1, gaps_optimizer="constant")
+_LQR_PRESET = EnvPreset(iterations=1000, horizon=10, gamma=0.9, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant")
+# Not in the paper: a small constant step for the section-5 example (one-step episodes, gamma = 1).
+_TWO_STATE_PRESET = EnvPreset(iterations=200, horizon=1, gamma=1.0, gpomdp_step=0.1, gaps_step=0.1, gaps_optimizer="constant")
 
 ENV_NAMES = ("lqr1d", "lqr2d", "lqr<k>d", "two-state")
 _LQR_NAME = re.compile(r"^lqr([1-9][0-9]*)d$")

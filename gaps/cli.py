@@ -1,0 +1,178 @@
+"""The `gaps` command line. `gaps train` flags are generated from `gaps.config.Config`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import types
+import typing
+from dataclasses import MISSING, fields
+
+import numpy as np
+
+from .config import Config, ConfigError
+from .events import IterationDone, RunFinished, RunStarted, SplitApplied
+from .train import TrainingDiverged, train
+
+DESCRIPTION = """\
+GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
+
+GAPS starts from one constant Gaussian policy over the whole state space, optimizes it with
+GPOMDP until the gradient is indistinguishable from noise, then splits the region whose
+gradient varies most at the state where the post-split gradients (computed from the same
+samples, Lemma 3.1) point in significantly opposite directions, and repeats.
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Errors are one line and exit code 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _field_type(annotation) -> type:
+    """int | None -> int, etc. (annotations are strings under `from __future__ import annotations`)."""
+    hint = typing.get_type_hints(Config)[annotation] if isinstance(annotation, str) else annotation
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    return hint
+
+
+def _add_config_flags(parser: argparse.ArgumentParser) -> None:
+    for f in fields(Config):
+        kind = _field_type(f.name)
+        default = f.default if f.default is not MISSING else None
+        shown = "the preset" if default is None else (f"{default:.4g}" if isinstance(default, float) else default)
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=kind,
+            default=default,
+            choices=f.metadata.get("choices"),
+            metavar=None if f.metadata.get("choices") else f.name.upper(),
+            help=f["help"] if "default:" in (f := dict(f.metadata))["help"] else f"{f['help']} (default: {shown})",
+        )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="gaps", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    train_p = sub.add_parser(
+        "train",
+        help="train a policy with GAPS or GPOMDP",
+        description="Train with GAPS or GPOMDP; progress on stderr, a summary at the end. "
+        "Environment presets (horizon, gamma, step size, iterations) follow the paper's "
+        "appendix C; every flag left at 'the preset' is filled from it.",
+    )
+    _add_config_flags(train_p)
+    train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    return parser
+
+
+class ProgressPrinter:
+    """A recorder that prints progress lines to a stream (stderr)."""
+
+    def __init__(self, stream=sys.stderr, every_seconds: float = 1.0, quiet: bool = False) -> None:
+        self.stream, self.every, self.quiet = stream, every_seconds, quiet
+        self.start = self.last = time.monotonic()
+        self.total = 0
+        self.started: RunStarted | None = None
+        self.last_iteration: IterationDone | None = None
+        self.splits: list[SplitApplied] = []
+
+    def _say(self, text: str) -> None:
+        if not self.quiet:
+            print(text, file=self.stream, flush=True)
+
+    def record(self, event) -> None:
+        if isinstance(event, RunStarted):
+            self.started, self.total = event, event.config.iterations
+            c = event.config
+            self._say(
+                f"gaps train: {c.algo} on {c.env} (dS={event.state_dim}, dA={event.action_dim}), "
+                f"N={c.batch}, H={c.horizon}, gamma={c.gamma}, sigma={c.sigma:.4g}, "
+                f"{c.optimizer} step {c.step_size}, {c.iterations} iterations, seed {c.seed}"
+            )
+        elif isinstance(event, SplitApplied):
+            self.splits.append(event)
+            self._say(
+                f"  iteration {event.iteration}: split region {event.region} at s[{event.axis}] <= "
+                f"{event.threshold:.4g} -> {event.partition.n_regions} regions"
+            )
+        elif isinstance(event, IterationDone):
+            self.last_iteration = event
+            now = time.monotonic()
+            if now - self.last >= self.every or event.iteration + 1 == self.total:
+                self.last = now
+                rate = (event.iteration + 1) / max(now - self.start, 1e-9)
+                self._say(
+                    f"  [{event.iteration + 1:>{len(str(self.total))}}/{self.total}] J {event.J:10.4g}  "
+                    f"|grad| {event.grad_norm:9.3g}  regions {event.n_regions_after:3d}  "
+                    f"params {len(event.params_after):4d}  {rate:7.1f} it/s"
+                )
+
+    def close(self) -> None:
+        pass
+
+
+def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
+    c = result.config
+    tail = result.J[-min(10, len(result.J)) :]
+    lines = [
+        f"done: {len(result.J)} iterations in {elapsed:.1f} s ({result.reason})",
+        f"  final J (batch mean, last {len(tail)} iterations): {tail.mean():.4f}",
+        f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}",
+    ]
+    if c.algo == "gaps":
+        stopped = f"; expansion stopped: {result.expansion_stopped}" if result.expansion_stopped else ""
+        lines.append(f"  expansions: {result.n_splits} at iterations {result.split_iterations}{stopped}")
+    if c.env.startswith("lqr") and c.algo == "gpomdp":
+        from .envs import make_env
+        from .lqr_exact import best_linear_policy, expected_return
+
+        env = make_env(c.env)
+        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
+        exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
+        lines.append(f"  exact J of the final K: {exact:.4f}   best linear policy: {best:.4f}")
+    return "\n".join(lines)
+
+
+def _train(args: argparse.Namespace) -> int:
+    values = {f.name: getattr(args, f.name) for f in fields(Config)}
+    try:
+        config = Config(**values)
+        config.resolved()
+    except ConfigError as e:
+        print(f"gaps train: error: {e}", file=sys.stderr)
+        return 2
+    printer = ProgressPrinter(quiet=args.quiet)
+    t0 = time.monotonic()
+    try:
+        result = train(config, printer)
+    except TrainingDiverged as e:
+        print(f"gaps train: diverged: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        it = printer.last_iteration.iteration + 1 if printer.last_iteration else 0
+        print(f"\ngaps train: interrupted after {it} complete iterations", file=sys.stderr)
+        return 130
+    print(_summary(result, printer, time.monotonic() - t0))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    np.seterr(all="ignore")  # non-finite values are detected and reported by train()
+    if args.command == "train":
+        return _train(args)
+    return 2  # unreachable: argparse rejects unknown commands
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
