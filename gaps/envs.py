@@ -83,7 +83,7 @@ class LQR:
     def step(self, actions, rng):
         s = self._state
         # Row-vector form: s' = s A' + a B'; reward uses s and a before the transition.
-        rewards = -(np.einsum("ni,ij,nj->n", s, self.Q, s) + np.einsum("ni,ij,nj->n", actions, self.R, actions))
+        rewards = -(((s @ self.Q) * s).sum(axis=1) + ((actions @ self.R) * actions).sum(axis=1))
         self._state = s @ self.A.T + actions @ self.B.T
         return self._state.copy(), rewards, np.zeros(len(s), dtype=bool)
 

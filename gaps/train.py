@@ -238,6 +238,10 @@ def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch
             recorder.record(SplitSearched(k, epoch, attempt, rank, float(variances[region]), result, settings))
             attempt += 1
             if result.found:
+                block = grad.mean[region * p : (region + 1) * p]
+                scale = np.abs(grad.per_trajectory[:, region * p : (region + 1) * p]).max(initial=0.0)
+                if not np.allclose(result.grad_left + result.grad_right, block, rtol=0.0, atol=1e-10 * scale):
+                    raise RuntimeError(f"iteration {k}: Lemma 3.1 identity violated (left + right != parent)")
                 new_policy = policy.split(region, axis, result.threshold)
                 post = grad.mean.copy()
                 post[region * p : (region + 1) * p] = result.grad_left

@@ -1,0 +1,69 @@
+"""The `gaps` command line: help, a short run, and bad input (one line, exit code 2)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from gaps.cli import main
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_help_explains_every_setting(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--env", "--algo", "--iterations", "--batch", "--horizon", "--seed", "--sigma", "--alpha",
+                 "--candidates", "--max-splits", "--expansion-retries", "--convergence-window", "--step-size"):
+        assert flag in out
+    assert "sigma^2 = 0.1" in out
+
+
+def test_top_level_help_lists_train():
+    result = run_cli("--help")
+    assert result.returncode == 0 and "train" in result.stdout
+
+
+def test_short_training_run_prints_progress_and_summary():
+    result = run_cli("train", "--env", "lqr1d", "--algo", "gpomdp", "--iterations", "30", "--batch", "20", "--seed", "1")
+    assert result.returncode == 0, result.stderr
+    assert "[30/30]" in result.stderr
+    assert "final J" in result.stdout and "exact J of the final K" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--batch", "1"],
+        ["train", "--horizon", "0"],
+        ["train", "--sigma", "0"],
+        ["train", "--alpha", "1.5"],
+        ["train", "--env", "cartpole"],
+        ["train", "--algo", "ppo"],
+        ["train", "--step-size", "-1"],
+        ["train", "--batch", "ten"],
+        ["train", "--no-such-flag"],
+        ["train", "--env", "two-state", "--algo", "gpomdp"],
+        ["fly"],
+    ],
+)
+def test_bad_input_is_one_line_and_exit_code_2(args):
+    result = run_cli(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert result.stdout == ""
+
+
+def test_divergence_exits_nonzero_naming_the_iteration():
+    result = run_cli("train", "--algo", "gpomdp", "--optimizer", "constant", "--step-size", "1e6",
+                     "--iterations", "50", "--quiet")
+    assert result.returncode == 1
+    assert "iteration" in result.stderr and "Traceback" not in result.stderr
