@@ -48,6 +48,8 @@ def estimate_gradient(
     baseline: str = "optimal",
 ) -> GradientEstimate:
     """Gradient estimate from per-step scores (N, H, D), rewards (N, H) and alive (N, H)."""
+    if baseline not in BASELINES:
+        raise ValueError(f"unknown baseline {baseline!r}; choose one of {BASELINES}")
     n, h, d = scores.shape
     live = alive[..., None]
     s = np.where(live, scores, 0.0)

@@ -46,13 +46,18 @@ def angles_between(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     Uses Kahan's formula 2 atan2(| |v|u - |u|v |, | |v|u + |u|v |), accurate near 0 and pi
     where arccos of a normalised dot product is not.
     """
-    nu = np.linalg.norm(left, axis=-1)
-    nv = np.linalg.norm(right, axis=-1)
-    a = left * nv[..., None]
-    b = right * nu[..., None]
-    with np.errstate(invalid="ignore"):
+    # The angle does not depend on the vectors' lengths: rescale each by its largest entry
+    # first, so that norms neither underflow nor overflow.
+    su = np.abs(left).max(axis=-1, keepdims=True, initial=0.0)
+    sv = np.abs(right).max(axis=-1, keepdims=True, initial=0.0)
+    nonzero = (su[..., 0] > 0) & (sv[..., 0] > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u, v = left / su, right / sv
+        nu = np.linalg.norm(u, axis=-1)[..., None]
+        nv = np.linalg.norm(v, axis=-1)[..., None]
+        a, b = u * nv, v * nu
         angle = 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
-    return np.where((nu > 0) & (nv > 0), angle, np.nan)
+    return np.where(nonzero, angle, np.nan)
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,11 @@ def angle_test(angles: np.ndarray, alpha: float, min_angles: int) -> AngleTest:
     c = np.where(usable, np.cos(angles), 0.0).sum(axis=1)
     s = np.where(usable, np.sin(angles), 0.0).sum(axis=1)
     r = np.hypot(c, s)
+    # Equal angles have R = n exactly; summing cosines and sines can leave R a rounding error
+    # below n, which arccos near 1 would turn into a spurious ~1e-8 interval width.
+    equal = (n > 0) & (np.nanmax(np.where(usable, angles, -np.inf), axis=1, initial=-np.inf)
+                       == np.nanmin(np.where(usable, angles, np.inf), axis=1, initial=np.inf))
+    r = np.where(equal, n, r)
     chi = stats.chi2.ppf(1.0 - alpha, df=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         nf = n.astype(float)

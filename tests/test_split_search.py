@@ -128,7 +128,9 @@ def _thresholds_for(batch, in_region, axis, rng):
     arbitrary = rng.uniform(lo - 1.0, hi + 1.0, size=8)
     # Visited values in other regions too, and below-min / above-max / infinite thresholds.
     others = rng.choice(x_all.ravel(), size=4, replace=False)
-    extremes = np.array([lo - 10.0, hi + 10.0, -np.inf, np.inf, x_in.min(initial=lo), x_in.max(initial=hi)])
+    extremes = np.array([lo - 10.0, hi + 10.0, -np.inf, np.inf, lo, hi])
+    if len(x_in):  # the region's own extreme values: everything right of / left of them
+        extremes = np.concatenate([extremes, [x_in.min(), x_in.max()]])
     return np.concatenate([visited, arbitrary, others, extremes])
 
 
@@ -171,7 +173,10 @@ def test_lemma_3_1_eq4_matches_post_split_estimator(d, key):
         low, high = policy.partition.boxes()
         for axis in range(d):
             x_in = batch.states[:, :-1, axis][in_region]
-            inner = x_in[(x_in > low[region, axis]) & (x_in < high[region, axis]) & (x_in < x_in.max(initial=0))]
+            if len(x_in) == 0:
+                continue
+            # Visited values strictly inside the box, not the largest (so both children get steps).
+            inner = x_in[(x_in > low[region, axis]) & (x_in < high[region, axis]) & (x_in < x_in.max())]
             if len(inner) == 0:
                 continue
             for c in rng.choice(inner, size=min(2, len(inner)), replace=False):

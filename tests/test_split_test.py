@@ -162,11 +162,6 @@ def test_angles_between_near_parallel_random_rotation():
             assert abs(got[1] - (np.pi - t)) < 1e-14
 
 
-@pytest.mark.xfail(
-    reason="BUG (minor, numerical range): np.linalg.norm underflows for tiny non-zero vectors, "
-    "so a non-zero gradient of norm ~1e-170 is reported as NaN (treated as zero)",
-    strict=True,
-)
 def test_angles_between_tiny_nonzero_vectors():
     got = angles_between(np.array([[1e-170, 0.0]]), np.array([[-1e-170, 0.0]]))
     assert got[0] == np.pi
@@ -357,11 +352,6 @@ def test_equal_angles_nd_zero_width():
     assert not t1.valid[0]
 
 
-@pytest.mark.xfail(
-    reason="BUG (minor, numerical): for equal angles R rounds to n(1 - 2^-52) for some values, "
-    "and arccos near 1 turns that into a half-width of ~2e-8 instead of the documented 0",
-    strict=True,
-)
 def test_equal_angles_zero_width_for_any_value():
     t = angle_test(np.full((1, 5), 1.9), alpha=0.05, min_angles=1)
     assert abs(t.ci_high[0] - t.ci_low[0]) < 1e-12
@@ -412,3 +402,8 @@ def test_invalid_when_rayleigh_not_significant():
     assert not t05.valid[0]
     # At alpha = 0.1 the same sample is significant and valid.
     assert angle_test(angles, alpha=0.1, min_angles=10).valid[0]
+
+
+def test_angles_between_huge_vectors():
+    got = angles_between(np.array([[1e200, 0.0]]), np.array([[-1e200, 1e200]]))
+    assert got[0] == pytest.approx(3 * np.pi / 4, abs=1e-15)
