@@ -22,7 +22,7 @@ PIP = $(PIP_ENV) $(VPY) -m pip
 
 .DEFAULT_GOAL := help
 
-.PHONY: help venv run test test-slow bench clean
+.PHONY: help venv run test test-slow bench sample clean
 
 help:
 	@echo "Targets:"
@@ -31,6 +31,7 @@ help:
 	@echo "  make test       fast tests: pytest -m \"not slow\""
 	@echo "  make test-slow  only the slow tests: pytest -m slow"
 	@echo "  make bench      run every benchmarks/bench_*.py"
+	@echo "  make sample     regenerate the committed sample recording (recordings/$(SAMPLE).mcap)"
 	@echo "  make clean      remove $(VENV), build artefacts and caches (recordings/ is kept)"
 
 venv: $(STAMP)
@@ -40,6 +41,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PIP) install --upgrade pip setuptools wheel
 	$(PIP) install --no-build-isolation -c constraints.txt -e '.[test]'
 	touch $@
+
+SAMPLE = sample-lqr1d-gaps
+
+# The committed sample: a short lqr1d GAPS run with two expansions (tests read it).
+sample: $(STAMP)
+	$(VENV)/bin/gaps train --env lqr1d --algo gaps --iterations 30 --seed 0 --quiet --force --out recordings/$(SAMPLE)
 
 run: $(STAMP)
 	$(VENV)/bin/gaps train --env lqr1d --algo gaps

@@ -1,4 +1,8 @@
-"""The `gaps` command line. `gaps train` flags are generated from `gaps.config.Config`."""
+"""The `gaps` command line. `gaps train` flags are generated from `gaps.config.Config`.
+
+This module is the composition root: it wires the algorithm to the recorders. The algorithm
+modules of `gaps` never import `recorders` or `replay`.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +12,12 @@ import time
 import types
 import typing
 from dataclasses import MISSING, fields
+from pathlib import Path
 
 import numpy as np
 
 from .config import Config, ConfigError
-from .events import IterationDone, RunFinished, RunStarted, SplitApplied
+from .events import IterationDone, RunStarted, SplitApplied, Tee
 from .train import TrainingDiverged, train
 
 DESCRIPTION = """\
@@ -67,6 +72,16 @@ def build_parser() -> argparse.ArgumentParser:
         "appendix C; every flag left at 'the preset' is filled from it.",
     )
     _add_config_flags(train_p)
+    rec = train_p.add_argument_group("recording")
+    rec.add_argument("--out", metavar="PATH", help="write the record to PATH.mcap (default: "
+                     "recordings/<env>-<algo>-seed<seed>-<UTC time>.mcap under the current directory)")
+    rec.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    rec.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
+                     help="precision of the recorded states and actions; everything else is always "
+                     "float64 (default: float64, exact)")
+    rec.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                     help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
+    rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
     train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     return parser
 
@@ -139,26 +154,61 @@ def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
     return "\n".join(lines)
 
 
+def _recording_path(args, config) -> Path:
+    from recorders.mcap_recorder import default_recording_path
+
+    if args.out is None:
+        path = default_recording_path(config)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+    path = Path(args.out)
+    return path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
+
+
 def _train(args: argparse.Namespace) -> int:
     values = {f.name: getattr(args, f.name) for f in fields(Config)}
     try:
         config = Config(**values)
-        config.resolved()
+        resolved = config.resolved()
     except ConfigError as e:
         print(f"gaps train: error: {e}", file=sys.stderr)
         return 2
     printer = ProgressPrinter(quiet=args.quiet)
+    recorder, path = printer, None
+    if not args.no_record:
+        from recorders.mcap_recorder import McapRecorder, RecordingExists
+
+        path = _recording_path(args, resolved)
+        if not path.parent.is_dir():
+            print(f"gaps train: error: directory {path.parent} does not exist", file=sys.stderr)
+            return 2
+        try:
+            mcap = McapRecorder(path, force=args.force, record_dtype=args.record_dtype, compression=args.compression,
+                                command_line=["gaps", *sys.argv[1:]])
+        except RecordingExists as e:
+            print(f"gaps train: error: {e}", file=sys.stderr)
+            return 2
+        except OSError as e:
+            print(f"gaps train: error: cannot write {path}: {e.strerror}", file=sys.stderr)
+            return 2
+        recorder = Tee(printer, mcap)
+        print(f"gaps train: recording to {path}", file=sys.stderr)
     t0 = time.monotonic()
     try:
-        result = train(config, printer)
+        result = train(config, recorder)
     except TrainingDiverged as e:
         print(f"gaps train: diverged: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         it = printer.last_iteration.iteration + 1 if printer.last_iteration else 0
-        print(f"\ngaps train: interrupted after {it} complete iterations", file=sys.stderr)
+        saved = f"; the recording is complete up to there: {path}" if path else ""
+        print(f"\ngaps train: interrupted after {it} complete iterations{saved}", file=sys.stderr)
         return 130
+    finally:
+        recorder.close()
     print(_summary(result, printer, time.monotonic() - t0))
+    if path is not None:
+        print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
     return 0
 
 

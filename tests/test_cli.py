@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from gaps.cli import main
 
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # recordings/ default output lands here, not in the checkout
+
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120, env=env)
 
 
 def test_help_explains_every_setting(capsys):
@@ -60,6 +70,7 @@ def test_bad_input_is_one_line_and_exit_code_2(args):
     assert len(lines) == 1 and "error" in lines[0], result.stderr
     assert "Traceback" not in result.stderr
     assert result.stdout == ""
+    assert list(Path.cwd().iterdir()) == []  # nothing written
 
 
 def test_divergence_exits_nonzero_naming_the_iteration():

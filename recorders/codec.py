@@ -1,0 +1,220 @@
+"""Events <-> protobuf messages. Encoding and decoding sit side by side so that they cannot drift."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import numpy as np
+
+from gaps.config import Config
+from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched, SplitTestSettings
+from gaps.partition import Partition
+from gaps.rollout import Batch
+from gaps.split_search import SplitSearchResult
+from gaps.split_test import AngleTest
+
+from .schema import CLASSES, FormatError, decode_array, encode_array
+
+_TEST_FIELDS = ("n_angles", "resultant_length", "rayleigh_statistic", "rayleigh_p", "mean_angle", "ci_low", "ci_high", "valid")
+_PARTITION_ARRAYS = ("axis", "threshold", "left", "right", "region")
+
+
+def _arr(msg, name: str, where: str) -> np.ndarray:
+    if not msg.HasField(name):
+        raise FormatError(f"{where}: missing field {name}")
+    return decode_array(getattr(msg, name), f"{where}.{name}")
+
+
+# -- partition ------------------------------------------------------------------------------
+
+def encode_partition(p: Partition):
+    low, high = p.boxes()
+    fields = {k: encode_array(v) for k, v in p.as_arrays().items()}
+    return CLASSES["Partition"](
+        state_dim=p.state_dim, n_regions=p.n_regions, low=encode_array(low), high=encode_array(high), **fields
+    )
+
+
+def decode_partition(msg, where: str = "partition") -> Partition:
+    arrays = {k: _arr(msg, k, where) for k in _PARTITION_ARRAYS}
+    n = len(arrays["axis"])
+    if any(a.shape != (n,) for a in arrays.values()) or n == 0:
+        raise FormatError(f"{where}: node arrays of different lengths")
+    return Partition(state_dim=int(msg.state_dim), **arrays)
+
+
+# -- events ---------------------------------------------------------------------------------
+
+def encode_run_started(e: RunStarted, record_dtype: str, format_version: int):
+    msg = CLASSES["RunStarted"](
+        format_version=format_version,
+        config_json=json.dumps(e.config.to_dict(), sort_keys=True),
+        env_name=e.env_name,
+        algo=e.config.algo,
+        seed=e.config.seed,
+        state_dim=e.state_dim,
+        action_dim=e.action_dim,
+        discrete_actions=e.discrete_actions,
+        policy_kind=e.policy_kind,
+        base_family=e.base_family,
+        params_per_region=e.params_per_region,
+        sigma=e.config.sigma,
+        initial_params=encode_array(e.initial_params),
+        split_test_json=json.dumps(asdict(e.split_test), sort_keys=True),
+        record_dtype=record_dtype,
+    )
+    if e.partition is not None:
+        msg.partition.CopyFrom(encode_partition(e.partition))
+    return msg
+
+
+def decode_run_started(msg) -> RunStarted:
+    try:
+        config = Config.from_dict(json.loads(msg.config_json))
+        split_test = SplitTestSettings(**json.loads(msg.split_test_json))
+    except (ValueError, TypeError) as e:
+        raise FormatError(f"run started: unreadable config ({e})") from None
+    return RunStarted(
+        config=config,
+        env_name=msg.env_name,
+        state_dim=int(msg.state_dim),
+        action_dim=int(msg.action_dim),
+        discrete_actions=int(msg.discrete_actions),
+        policy_kind=msg.policy_kind,
+        base_family=msg.base_family,
+        params_per_region=int(msg.params_per_region),
+        initial_params=_arr(msg, "initial_params", "run started"),
+        partition=decode_partition(msg.partition, "run started.partition") if msg.HasField("partition") else None,
+        split_test=split_test,
+    )
+
+
+def encode_iteration(e: IterationDone, record_dtype: str) -> dict[str, object]:
+    """The four per-iteration messages, keyed by topic."""
+    b = e.batch
+    k = e.iteration
+    return {
+        "/iteration/scalars": CLASSES["IterationScalars"](
+            iteration=k, epoch=e.epoch, J=e.J, J_stderr=e.J_stderr, grad_norm=e.grad_norm,
+            convergence_statistic=e.convergence_statistic, n_regions_before=e.n_regions_before,
+            n_regions_after=e.n_regions_after, n_params_before=len(e.params_before),
+            n_params_after=len(e.params_after), step_size=e.step_size, seed_spawn_key=list(e.seed_spawn_key),
+        ),
+        "/iteration/batch": CLASSES["IterationBatch"](
+            iteration=k, states=encode_array(b.states, record_dtype), actions=encode_array(b.actions, record_dtype),
+            rewards=encode_array(b.rewards), alive=encode_array(b.alive), regions=encode_array(b.regions),
+        ),
+        "/iteration/gradient": CLASSES["IterationGradient"](
+            iteration=k, grad_mean=encode_array(e.grad_mean), grad_per_trajectory=encode_array(e.grad_per_trajectory),
+            baseline=encode_array(e.baseline),
+        ),
+        "/iteration/update": CLASSES["IterationUpdate"](
+            iteration=k, params_before=encode_array(e.params_before), grad_applied=encode_array(e.grad_applied),
+            params_after=encode_array(e.params_after),
+            optimizer_state=[
+                CLASSES["NamedArray"](name=name, array=encode_array(v)) for name, v in sorted(e.optimizer_state.items())
+            ],
+        ),
+    }
+
+
+def decode_iteration(parts: dict[str, object]) -> IterationDone:
+    s, b, g, u = (parts[t] for t in ("/iteration/scalars", "/iteration/batch", "/iteration/gradient", "/iteration/update"))
+    where = f"iteration {s.iteration}"
+    return IterationDone(
+        iteration=int(s.iteration),
+        epoch=int(s.epoch),
+        seed_spawn_key=tuple(int(x) for x in s.seed_spawn_key),
+        batch=Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive", "regions"))),
+        grad_mean=_arr(g, "grad_mean", where),
+        grad_per_trajectory=_arr(g, "grad_per_trajectory", where),
+        baseline=_arr(g, "baseline", where),
+        params_before=_arr(u, "params_before", where),
+        grad_applied=_arr(u, "grad_applied", where),
+        params_after=_arr(u, "params_after", where),
+        optimizer_state={n.name: decode_array(n.array, f"{where}.optimizer_state.{n.name}") for n in u.optimizer_state},
+        J=s.J,
+        J_stderr=s.J_stderr,
+        grad_norm=s.grad_norm,
+        convergence_statistic=s.convergence_statistic,
+        n_regions_before=int(s.n_regions_before),
+        n_regions_after=int(s.n_regions_after),
+        step_size=s.step_size,
+    )
+
+
+def encode_split_search(e: SplitSearched):
+    r = e.result
+    tests = {name: encode_array(getattr(r.test, name)) for name in _TEST_FIELDS}
+    return CLASSES["SplitSearch"](
+        iteration=e.iteration, epoch=e.epoch, attempt=e.attempt, region_rank=e.region_rank, region=r.region,
+        axis=r.axis, region_variance=e.region_variance, found=r.found, chosen=r.chosen, threshold=r.threshold,
+        n_candidates=len(r.thresholds), n_valid=int(r.test.valid.sum()), alpha=e.settings.alpha,
+        candidates_setting=e.settings.candidates, min_angles=e.settings.min_angles,
+        candidate_steps=encode_array(r.candidate_steps), thresholds=encode_array(r.thresholds),
+        norm_left=encode_array(r.norm_left), norm_right=encode_array(r.norm_right),
+        grad_left=encode_array(r.grad_left), grad_right=encode_array(r.grad_right),
+        chosen_angles=encode_array(r.chosen_angles), **tests,
+    )
+
+
+def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
+    where = f"split search at iteration {msg.iteration}"
+    test = AngleTest(**{name: _arr(msg, name, where) for name in _TEST_FIELDS})
+    result = SplitSearchResult(
+        region=int(msg.region), axis=int(msg.axis), candidate_steps=_arr(msg, "candidate_steps", where),
+        thresholds=_arr(msg, "thresholds", where), test=test, norm_left=_arr(msg, "norm_left", where),
+        norm_right=_arr(msg, "norm_right", where), chosen=int(msg.chosen), grad_left=_arr(msg, "grad_left", where),
+        grad_right=_arr(msg, "grad_right", where), chosen_angles=_arr(msg, "chosen_angles", where),
+    )
+    if (msg.alpha, msg.candidates_setting, msg.min_angles) != (settings.alpha, settings.candidates, settings.min_angles):
+        settings = SplitTestSettings(msg.alpha, int(msg.candidates_setting), int(msg.min_angles))
+    return SplitSearched(int(msg.iteration), int(msg.epoch), int(msg.attempt), int(msg.region_rank),
+                         msg.region_variance, result, settings)
+
+
+def encode_split_applied(e: SplitApplied):
+    return CLASSES["SplitApplied"](
+        iteration=e.iteration, new_epoch=e.new_epoch, region=e.region, new_region=e.new_region, axis=e.axis,
+        threshold=e.threshold, partition=encode_partition(e.partition),
+        params_replicated=encode_array(e.params_replicated), grad_left=encode_array(e.grad_left),
+        grad_right=encode_array(e.grad_right),
+    )
+
+
+def decode_split_applied(msg) -> SplitApplied:
+    where = f"split applied at iteration {msg.iteration}"
+    return SplitApplied(
+        iteration=int(msg.iteration), new_epoch=int(msg.new_epoch), region=int(msg.region),
+        new_region=int(msg.new_region), axis=int(msg.axis), threshold=msg.threshold,
+        partition=decode_partition(msg.partition, where + ".partition"),
+        params_replicated=_arr(msg, "params_replicated", where), grad_left=_arr(msg, "grad_left", where),
+        grad_right=_arr(msg, "grad_right", where),
+    )
+
+
+def encode_partition_snapshot(first_iteration: int, epoch: int, partition: Partition | None, theta: np.ndarray):
+    msg = CLASSES["PartitionSnapshot"](first_iteration=first_iteration, epoch=epoch, theta=encode_array(theta))
+    if partition is not None:
+        msg.partition.CopyFrom(encode_partition(partition))
+    return msg
+
+
+def encode_run_finished(e: RunFinished):
+    msg = CLASSES["RunFinished"](
+        reason=e.reason, iterations=e.iterations, n_splits=e.n_splits, expansion_stopped=e.expansion_stopped,
+        final_J=e.final_J, message=e.message, final_params=encode_array(e.final_params),
+    )
+    if e.partition is not None:
+        msg.partition.CopyFrom(encode_partition(e.partition))
+    return msg
+
+
+def decode_run_finished(msg) -> RunFinished:
+    return RunFinished(
+        reason=msg.reason, iterations=int(msg.iterations), n_splits=int(msg.n_splits),
+        expansion_stopped=msg.expansion_stopped, final_params=_arr(msg, "final_params", "run finished"),
+        partition=decode_partition(msg.partition, "run finished.partition") if msg.HasField("partition") else None,
+        final_J=msg.final_J, message=msg.message,
+    )
