@@ -17,6 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config, ConfigError
+from .envs import make_env
+from .evaluate import evaluate
+from .lqr_exact import best_linear_policy, expected_return
 from .events import IterationDone, RunStarted, SplitApplied, Tee
 from .train import TrainingDiverged, train
 
@@ -28,6 +31,9 @@ GPOMDP until the gradient is indistinguishable from noise, then splits the regio
 gradient varies most at the state where the post-split gradients (computed from the same
 samples, Lemma 3.1) point in significantly opposite directions, and repeats.
 """
+
+
+EVALUATION_EPISODES = 10_000
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,7 +63,7 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
             default=default,
             choices=f.metadata.get("choices"),
             metavar=None if f.metadata.get("choices") else f.name.upper(),
-            help=f["help"] if "default:" in (f := dict(f.metadata))["help"] else f"{f['help']} (default: {shown})",
+            help=f.metadata["help"] if "default:" in f.metadata["help"] else f"{f.metadata['help']} (default: {shown})",
         )
 
 
@@ -105,10 +111,12 @@ class ProgressPrinter:
         if isinstance(event, RunStarted):
             self.started, self.total = event, event.config.iterations
             c = event.config
+            noise = "" if event.discrete_actions else f", sigma={c.sigma:.4g}"
+            schedule = "" if c.step_schedule == "constant" else f" ({c.step_schedule})"
             self._say(
                 f"gaps train: {c.algo} on {c.env} (dS={event.state_dim}, dA={event.action_dim}), "
-                f"N={c.batch}, H={c.horizon}, gamma={c.gamma}, sigma={c.sigma:.4g}, "
-                f"{c.optimizer} step {c.step_size}, {c.iterations} iterations, seed {c.seed}"
+                f"N={c.batch}, H={c.horizon}, gamma={c.gamma}{noise}, "
+                f"{c.optimizer} step {c.step_size}{schedule}, {c.iterations} iterations, seed {c.seed}"
             )
         elif isinstance(event, SplitApplied):
             self.splits.append(event)
@@ -143,14 +151,17 @@ def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
     if c.algo == "gaps":
         stopped = f"; expansion stopped: {result.expansion_stopped}" if result.expansion_stopped else ""
         lines.append(f"  expansions: {result.n_splits} at iterations {result.split_iterations}{stopped}")
+    env = make_env(c.env)
     if c.env.startswith("lqr") and c.algo == "gpomdp":
-        from .envs import make_env
-        from .lqr_exact import best_linear_policy, expected_return
-
-        env = make_env(c.env)
-        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
         exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  exact J of the final K: {exact:.4f}   best linear policy: {best:.4f}")
+        lines.append(f"  exact J of the final policy: {exact:.4f}")
+    else:
+        ev = evaluate(env, result.policy, EVALUATION_EPISODES, c.horizon, c.gamma, seed=c.seed + 1_000_003)
+        low, high = ev.ci95
+        lines.append(f"  J of the final policy ({ev.episodes} fresh episodes): {ev.J:.4f}  95% CI [{low:.4f}, {high:.4f}]")
+    if c.env.startswith("lqr"):
+        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
+        lines.append(f"  best linear policy (exact): {best:.4f}")
     return "\n".join(lines)
 
 

@@ -8,14 +8,18 @@ shows.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from .envs import UnknownEnvironment, env_preset, make_env
 from .gpomdp import BASELINES, ESTIMATORS
-from .optim import OPTIMIZERS
+from .optim import OPTIMIZERS, STEP_SCHEDULES
 
 ALGORITHMS = ("gaps", "gpomdp")
 AXIS_ORDERS = ("round-robin", "shuffle")
+
+
+MEMORY_BUDGET = 16 * 2**30  # the machines this is built for have 24 GiB
 
 
 class ConfigError(ValueError):
@@ -39,8 +43,11 @@ class Config:
                         "is sigma^2 = 0.1 as in the paper's text (its public code used sigma = 0.1)")
     estimator: str = _opt("gpomdp", "gradient estimator (eq. 2)", ESTIMATORS)
     baseline: str = _opt("optimal", "baseline: optimal per-step, per-component (eq. 39) or none", BASELINES)
-    optimizer: str | None = _opt(None, "adam or constant step; default: the environment's preset", OPTIMIZERS)
+    optimizer: str | None = _opt(None, "adam or constant step; default: the environment's preset for gaps, "
+                                 "adam for gpomdp (as in the paper's appendix C)", OPTIMIZERS)
     step_size: float | None = _opt(None, "step size eta (Adam's learning rate); default: the preset")
+    step_schedule: str = _opt("constant", "step size over iterations k: constant, or inverse-sqrt "
+                              "(eta / sqrt(k + 1))", STEP_SCHEDULES)
     adam_beta1: float = _opt(0.9, "Adam first-moment decay")
     adam_beta2: float = _opt(0.999, "Adam second-moment decay")
     adam_eps: float = _opt(1e-8, "Adam epsilon")
@@ -81,6 +88,7 @@ class Config:
 
     def validate(self) -> None:
         """Raise ConfigError with one readable line for the first invalid setting."""
+        self._check_types()
         try:
             env = make_env(self.env)
         except UnknownEnvironment as e:
@@ -116,6 +124,34 @@ class Config:
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
+        self._check_resources(env)
+
+    def _check_types(self) -> None:
+        hints = typing.get_type_hints(Config)
+        for f in fields(self):
+            value, hint = getattr(self, f.name), hints[f.name]
+            allowed = tuple(a for a in typing.get_args(hint)) or (hint,)
+            if value is None and type(None) in allowed:
+                continue
+            if float in allowed and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not any(isinstance(value, t) and not (t is int and isinstance(value, bool)) for t in allowed if t is not type(None)):
+                names = " or ".join("None" if t is type(None) else t.__name__ for t in allowed)
+                raise ConfigError(f"{f.name} must be {names}; got {getattr(self, f.name)!r}")
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{f.name} must be finite; got {value}")
+
+    def _check_resources(self, env) -> None:
+        """Refuse settings whose per-iteration arrays could not fit in memory (bytes, rough)."""
+        horizon = self.horizon or env_preset(self.env).horizon
+        steps = self.batch * (horizon + 1)
+        per_step = env.state_dim + env.action_dim * (env.state_dim + 2)  # states, actions, scores, terms
+        needed = 8 * 8 * steps * per_step + 8 * 6 * self.candidates * self.batch * max(env.action_dim, 1)
+        if needed > MEMORY_BUDGET:
+            raise ConfigError(
+                f"batch {self.batch} x horizon {horizon} x candidates {self.candidates} on {self.env} needs about "
+                f"{needed / 2**30:.0f} GiB per iteration (limit {MEMORY_BUDGET / 2**30:.0f} GiB)"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -132,6 +132,7 @@ _TWO_STATE_PRESET = EnvPreset(iterations=200, horizon=1, gamma=1.0, gpomdp_step=
 
 ENV_NAMES = ("lqr1d", "lqr2d", "lqr<k>d", "two-state")
 _LQR_NAME = re.compile(r"^lqr([1-9][0-9]*)d$")
+MAX_LQR_DIM = 1000
 
 
 class UnknownEnvironment(ValueError):
@@ -142,6 +143,8 @@ def make_env(name: str) -> BatchEnv:
     """Build an environment by name: 'lqr1d', 'lqr2d', any 'lqr<k>d', or 'two-state'."""
     m = _LQR_NAME.match(name)
     if m:
+        if int(m.group(1)) > MAX_LQR_DIM:
+            raise UnknownEnvironment(f"{name}: LQR dimensions above {MAX_LQR_DIM} are not supported")
         return LQR(state_dim=int(m.group(1)))
     if name == "two-state":
         return TwoState()

@@ -75,7 +75,7 @@ class IterationDone:
     convergence_statistic: float  # NaN until the window is full
     n_regions_before: int
     n_regions_after: int
-    step_size: float
+    step_size: float  # eta of this iteration's update (after the step schedule)
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ class SplitApplied:
 
 @dataclass(frozen=True)
 class RunFinished:
-    reason: str  # "iterations", "diverged" or "interrupted"
+    reason: str  # "iterations", "diverged", "interrupted" or "error"
     iterations: int  # completed iterations
     n_splits: int
     expansion_stopped: str  # "", "no valid split", "max splits"

@@ -12,6 +12,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 OPTIMIZERS = ("adam", "constant")
+STEP_SCHEDULES = ("constant", "inverse-sqrt")
+
+
+def scheduled_step(step_size: float, schedule: str, iteration: int) -> float:
+    """eta_k: constant, or eta / sqrt(k + 1) (the optimizer's step size, Adam's learning rate)."""
+    if schedule == "constant":
+        return step_size
+    if schedule == "inverse-sqrt":
+        return step_size / float(np.sqrt(iteration + 1))
+    raise ValueError(f"unknown step schedule {schedule!r}; choose one of {STEP_SCHEDULES}")
 
 
 @dataclass

@@ -38,7 +38,7 @@ from .events import (
     SplitTestSettings,
 )
 from .gpomdp import estimate_gradient
-from .optim import make_optimizer
+from .optim import make_optimizer, scheduled_step
 from .partition import Partition
 from .policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
 from .rollout import rollout
@@ -167,6 +167,7 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
                     if config.max_splits is not None and len(split_iterations) >= config.max_splits:
                         expanding, expansion_stopped = False, "max splits"
 
+            optimizer.step_size = scheduled_step(config.step_size, config.step_schedule, k)
             params_after = optimizer.step(policy.params, grad_applied)
             policy = policy.with_params(params_after)
             returns_history.append(J)
@@ -189,7 +190,7 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
                     convergence_statistic=stat,
                     n_regions_before=n_regions_before,
                     n_regions_after=policy.n_regions,
-                    step_size=config.step_size,
+                    step_size=optimizer.step_size,
                 )
             )
     except TrainingDiverged:

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
 
+from gaps import Config
 from gaps.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -28,9 +31,12 @@ def test_help_explains_every_setting(capsys):
     with pytest.raises(SystemExit) as info:
         main(["train", "--help"])
     assert info.value.code == 0
-    out = capsys.readouterr().out
-    for flag in ("--env", "--algo", "--iterations", "--batch", "--horizon", "--seed", "--sigma", "--alpha",
-                 "--candidates", "--max-splits", "--expansion-retries", "--convergence-window", "--step-size"):
+    out = " ".join(capsys.readouterr().out.split())  # undo argparse's line wrapping
+    for f in fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in out, flag
+        assert " ".join(f.metadata["help"].split()[:4]) in out, f"help text of {flag}"
+    for flag in ("--out", "--force", "--record-dtype", "--no-record", "--quiet"):
         assert flag in out
     assert "sigma^2 = 0.1" in out
 
@@ -44,7 +50,7 @@ def test_short_training_run_prints_progress_and_summary():
     result = run_cli("train", "--env", "lqr1d", "--algo", "gpomdp", "--iterations", "30", "--batch", "20", "--seed", "1")
     assert result.returncode == 0, result.stderr
     assert "[30/30]" in result.stderr
-    assert "final J" in result.stdout and "exact J of the final K" in result.stdout
+    assert "final J" in result.stdout and "exact J of the final policy" in result.stdout and "best linear policy" in result.stdout
 
 
 @pytest.mark.parametrize(
@@ -77,4 +83,4 @@ def test_divergence_exits_nonzero_naming_the_iteration():
     result = run_cli("train", "--algo", "gpomdp", "--optimizer", "constant", "--step-size", "1e6",
                      "--iterations", "50", "--quiet")
     assert result.returncode == 1
-    assert "iteration" in result.stderr and "Traceback" not in result.stderr
+    assert re.search(r"diverged: iteration \d+: non-finite", result.stderr) and "Traceback" not in result.stderr

@@ -420,3 +420,31 @@ def test_evaluate_candidates_fields(d):
         np.testing.assert_allclose(result.chosen_angles, angles_between(left, right)[0], rtol=0, atol=1e-12)
         assert np.sum(~np.isnan(result.chosen_angles)) == result.test.n_angles[result.chosen]
     assert found > 0, "no candidate chosen: the field checks are vacuous"
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_lemma_3_1_with_episodes_that_end_early(d):
+    """Early termination: dead steps hold garbage; left + right still equals the parent exactly."""
+    rng = _rng(9, d)
+    n, h = 48, 10
+    part = _random_partition(d, 3, rng)
+    theta = rng.standard_normal((part.n_regions, d))
+    policy = PiecewisePolicy(part, theta, GaussianMean(d, 0.5))
+    states = rng.standard_normal((n, h + 1, d)) * 2.0
+    lengths = rng.integers(1, h + 1, size=n)
+    alive = np.arange(h)[None, :] < lengths[:, None]
+    actions = rng.standard_normal((n, h, d))
+    rewards = np.where(alive, -rng.random((n, h)), 1e30)  # garbage where dead
+    regions = part.locate(states[:, :-1])
+    batch = Batch(states, actions, np.where(alive, rewards, 0.0), alive, regions)
+    scores = policy.step_scores(states[:, :-1], actions, regions)
+    scores[~alive] = 1e30  # estimate_gradient must ignore dead steps entirely
+    grad = estimate_gradient(scores, rewards, alive, 0.9)
+    assert np.isfinite(grad.per_trajectory).all()
+    for region in range(part.n_regions):
+        block = _block(region, d)
+        for axis in range(d):
+            thresholds = np.concatenate([states[:, :-1, axis][alive], rng.uniform(-3, 3, 5)])
+            left, right = candidate_gradients(states[:, :-1, axis], region_steps(batch, region),
+                                              grad.step_terms[:, :, block], thresholds)
+            _assert_rel(left + right, np.broadcast_to(grad.per_trajectory[:, block], left.shape))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_same
 
 from gaps import Config, ConfigError, ListRecorder, TrainingDiverged, train
 from gaps.envs import make_env
@@ -111,18 +112,10 @@ def test_same_seed_same_run_different_seed_different_run():
     a, b = ListRecorder(), ListRecorder()
     train(cfg, a)
     train(cfg, b)
-    assert [type(e) for e in a.events] == [type(e) for e in b.events]
     assert len(a.of(SplitApplied)) >= 1  # the comparison covers split searches too
-    for x, y in zip(a.events, b.events):
-        if isinstance(x, IterationDone):
-            for name in ("params_before", "params_after", "grad_mean", "grad_per_trajectory", "baseline"):
-                np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
-            for name in ("states", "actions", "rewards", "alive", "regions"):
-                np.testing.assert_array_equal(getattr(x.batch, name), getattr(y.batch, name))
-        if isinstance(x, SplitSearched):
-            np.testing.assert_array_equal(x.result.candidate_steps, y.result.candidate_steps)
-            np.testing.assert_array_equal(x.result.test.rayleigh_p, y.result.test.rayleigh_p)
-            assert x.result.chosen == y.result.chosen
+    assert len(a.events) == len(b.events)
+    for i, (x, y) in enumerate(zip(a.events, b.events)):
+        assert_same(x, y, f"event {i} ({type(x).__name__})")
     c = ListRecorder()
     train(Config(env="lqr2d", algo="gaps", iterations=150, seed=1), c)
     first = lambda r: r.of(IterationDone)[0].batch.states
@@ -186,6 +179,13 @@ def test_interrupt_finishes_the_event_stream():
         (dict(gamma=1.5), "gamma"),
         (dict(env="two-state", algo="gpomdp"), "discrete actions"),
         (dict(candidates=0), "candidates"),
+        (dict(batch=2.5), "batch must be int"),
+        (dict(env=None), "env must be str"),
+        (dict(adam_eps=float("inf")), "finite"),
+        (dict(env="lqr5000d"), "not supported"),
+        (dict(horizon=100_000_000), "GiB per iteration"),
+        (dict(candidates=50_000_000), "GiB per iteration"),
+        (dict(step_schedule="cosine"), "step_schedule"),
     ],
 )
 def test_invalid_settings_are_rejected_in_one_line(settings, fragment):
@@ -217,3 +217,9 @@ def test_gaps_on_the_two_state_example_never_splits_per_trajectory():
     assert result.n_splits == 0
     searches = rec.of(SplitSearched)
     assert searches and all((e.result.test.n_angles == 0).all() for e in searches)
+
+
+def test_inverse_sqrt_step_schedule():
+    rec = ListRecorder()
+    train(Config(env="lqr1d", algo="gpomdp", iterations=5, step_size=0.02, step_schedule="inverse-sqrt"), rec)
+    assert [e.step_size for e in rec.of(IterationDone)] == [0.02 / np.sqrt(k + 1) for k in range(5)]
