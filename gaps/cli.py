@@ -7,6 +7,7 @@ modules of `gaps` never import `recorders` or `replay`.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import types
@@ -89,7 +90,59 @@ def build_parser() -> argparse.ArgumentParser:
                      help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
     rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
     train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    _add_replay_parser(sub)
     return parser
+
+
+def _add_replay_parser(sub) -> None:
+    replay = sub.add_parser(
+        "replay", help="inspect a recording: rebuild policies, re-check split decisions, what-if, diff",
+        description="Offline analysis of a recording (RUN.mcap). Errors are one line with exit code 2.",
+    )
+    cmds = replay.add_subparsers(dest="replay_command", metavar="SUBCOMMAND", parser_class=_Parser, required=True)
+
+    def command(name: str, help: str):
+        p = cmds.add_parser(name, help=help, description=help)
+        p.add_argument("--json", action="store_true", help="machine-readable output")
+        return p
+
+    def which(p):
+        g = p.add_mutually_exclusive_group(required=True)
+        g.add_argument("--iteration", type=int, metavar="K",
+                       help="the policy that collected batch K (K = number of iterations: the final policy)")
+        g.add_argument("--epoch", type=int, metavar="E",
+                       help="the converged policy of epoch E (the one that acted when its expansion was decided; "
+                       "the final policy for the last epoch)")
+
+    p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
+                "whether the file was cut short")
+    p.add_argument("run", metavar="RUN.mcap")
+    p = command("policy", "the policy at an iteration or epoch; JSON: {iteration, sigma, regions: [{low, high, "
+                "theta}]} (null bounds are unbounded) or {iteration, sigma, K}")
+    p.add_argument("run", metavar="RUN.mcap")
+    which(p)
+    p = command("recheck", "re-run every recorded split decision on its stored batch; exit 0 iff all reproduce exactly")
+    p.add_argument("run", metavar="RUN.mcap")
+    p = command("whatif", "re-run one recorded split search with other settings")
+    p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("--search", type=int, required=True, metavar="N", help="index of the search in record order (0-based)")
+    p.add_argument("--alpha", type=float, help="significance level (default: the recorded one)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--candidates", type=int, metavar="C", help="sample C new candidates (default: the recorded ones)")
+    g.add_argument("--all-states", action="store_true", help="every visited state in the region")
+    g.add_argument("--grid", type=int, metavar="G", help="G evenly spaced thresholds over the visited range")
+    p.add_argument("--axis", type=int, help="another split axis")
+    p.add_argument("--region", type=int, help="another region (at that iteration)")
+    p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
+    p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
+    p = command("evaluate", "fresh rollouts of a rebuilt policy: J with a 95%% CI")
+    p.add_argument("run", metavar="RUN.mcap")
+    which(p)
+    p.add_argument("--episodes", type=int, required=True, metavar="N")
+    p.add_argument("--seed", type=int, required=True, metavar="S")
+    p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
+    p.add_argument("a", metavar="A.mcap")
+    p.add_argument("b", metavar="B.mcap")
 
 
 class ProgressPrinter:
@@ -230,8 +283,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     np.seterr(all="ignore")  # non-finite values are detected and reported by train()
-    if args.command == "train":
-        return _train(args)
+    try:
+        if args.command == "train":
+            return _train(args)
+        if args.command == "replay":
+            from replay.cli import run_command
+
+            return run_command(args)
+    except BrokenPipeError:  # e.g. `gaps replay policy ... | head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     return 2  # unreachable: argparse rejects unknown commands
 
 

@@ -117,10 +117,28 @@ def evaluate_candidates(
     min_angles: int,
 ) -> SplitSearchResult:
     """Phases 3-4 for given candidate states: gradients, angle test, selection by ||g_l|| + ||g_r||."""
+    thresholds = batch.states[candidate_steps[:, 0], candidate_steps[:, 1], axis]
+    return evaluate_thresholds(batch, step_terms, region, params_per_region, axis, thresholds, alpha, min_angles,
+                               candidate_steps)
+
+
+def evaluate_thresholds(
+    batch: Batch,
+    step_terms: np.ndarray,
+    region: int,
+    params_per_region: int,
+    axis: int,
+    thresholds: np.ndarray,
+    alpha: float,
+    min_angles: int,
+    candidate_steps: np.ndarray | None = None,
+) -> SplitSearchResult:
+    """`evaluate_candidates` for arbitrary thresholds (e.g. a grid); candidate_steps -1 if not states."""
+    if candidate_steps is None:
+        candidate_steps = np.full((len(thresholds), 2), -1, dtype=np.int64)
     in_region = region_steps(batch, region)
     block = slice(region * params_per_region, (region + 1) * params_per_region)
     phi = step_terms[:, :, block]
-    thresholds = batch.states[candidate_steps[:, 0], candidate_steps[:, 1], axis]
     left, right = candidate_gradients(batch.states[:, :-1, axis], in_region, phi, thresholds)
     angles = angles_between(left, right)
     test = angle_test(angles, alpha, min_angles)

@@ -14,7 +14,7 @@ from gaps.rollout import Batch
 from gaps.split_search import SplitSearchResult
 from gaps.split_test import AngleTest
 
-from .schema import CLASSES, FormatError, decode_array, encode_array
+from .schema import CLASSES, FORMAT_VERSION, FormatError, decode_array, encode_array
 
 _TEST_FIELDS = ("n_angles", "resultant_length", "rayleigh_statistic", "rayleigh_p", "mean_angle", "ci_low", "ci_high", "valid")
 _PARTITION_ARRAYS = ("axis", "threshold", "left", "right", "region")
@@ -70,6 +70,9 @@ def encode_run_started(e: RunStarted, record_dtype: str, format_version: int):
 
 
 def decode_run_started(msg) -> RunStarted:
+    if msg.format_version > FORMAT_VERSION:
+        raise FormatError(f"recording format {msg.format_version} is newer than this reader's {FORMAT_VERSION}; "
+                          "upgrade gaps-toolkit")
     try:
         config = Config.from_dict(json.loads(msg.config_json))
         split_test = SplitTestSettings(**json.loads(msg.split_test_json))

@@ -8,21 +8,25 @@ arrays are validated before they are allocated (`recorders.schema.decode_array`)
 
 from __future__ import annotations
 
+import io
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from google.protobuf.message import DecodeError
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 from gaps.events import Event, IterationDone, RunStarted
 
 from . import codec
-from .schema import CLASSES, FORMAT_VERSION, ITERATION_TOPICS, PACKAGE, TOPICS, FormatError
+from .schema import CLASSES, ITERATION_TOPICS, PACKAGE, TOPICS, FormatError
 
 MAGIC = b"\x89MCAP0\r\n"
-RECORD_SIZE_LIMIT = 1 << 31  # refuse records above 2 GiB instead of allocating them
+RECORD_SIZE_LIMIT = 1 << 31  # refuse records (and decompressed chunks) above 2 GiB instead of allocating them
 
 
 class RecordingError(ValueError):
@@ -46,25 +50,53 @@ class Recording:
         return self.of(IterationDone)
 
 
-def read_recording(path: str | Path) -> Recording:
-    """All events of a recording, in the order they were recorded. Raises RecordingError."""
-    path = Path(path)
+def open_mcap(path: Path):
     try:
         stream = open(path, "rb")
     except OSError as e:
         raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
-    with stream:
-        if stream.read(len(MAGIC)) != MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file")
-        stream.seek(0)
+    if stream.read(len(MAGIC)) != MAGIC:
+        stream.close()
+        raise RecordingError(f"{path}: not an MCAP file")
+    stream.seek(0)
+    return stream
+
+
+def _chunk_records(chunk: Chunk, where: str) -> list:
+    """The records of a chunk, CRC-checked; its declared size is checked before decompressing."""
+    if chunk.uncompressed_size > RECORD_SIZE_LIMIT:
+        raise FormatError(f"{where}: chunk declares {chunk.uncompressed_size} bytes uncompressed")
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def iter_records(stream):
+    """Every record of the stream in file order, chunks opened (CRC-checked) in place."""
+    reader = StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=RECORD_SIZE_LIMIT)
+    for record in reader.records:
+        if isinstance(record, Chunk):
+            yield from _chunk_records(record, "chunk")
+        else:
+            yield record
+
+
+def _decode(topic: str, data: bytes):
+    try:
+        return CLASSES[TOPICS[topic]].FromString(data)
+    except DecodeError:
+        raise FormatError(f"a {topic} message is not valid protobuf") from None
+
+
+def read_recording(path: str | Path) -> Recording:
+    """All events of a recording, in the order they were recorded. Raises RecordingError."""
+    path = Path(path)
+    with open_mcap(path) as stream:
         rec = Recording(path)
         topics: dict[int, str] = {}
         parts: dict[int, dict[str, object]] = {}
         started: RunStarted | None = None
         footer = False
-        reader = StreamReader(stream, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT)
         try:
-            for record in reader.records:
+            for record in iter_records(stream):
                 if isinstance(record, Schema) and record.name.startswith(PACKAGE) and record.encoding != "protobuf":
                     raise RecordingError(f"{path}: schema {record.name} has encoding {record.encoding!r}")
                 if isinstance(record, Channel):
@@ -77,8 +109,7 @@ def read_recording(path: str | Path) -> Recording:
                     topic = topics.get(record.channel_id)
                     if topic not in TOPICS:
                         continue  # a topic added by a newer minor revision: ignore it
-                    msg = CLASSES[TOPICS[topic]].FromString(record.data)
-                    started = _dispatch(rec, topic, msg, parts, started)
+                    started = _dispatch(rec, topic, _decode(topic, record.data), parts, started)
         except CRCValidationError as e:
             raise RecordingError(f"{path}: CRC check failed after {len(rec.iterations)} complete iterations ({e})") from None
         except (EndOfFile, struct.error, RecordLengthLimitExceeded, InvalidMagic) as e:
@@ -95,13 +126,69 @@ def read_recording(path: str | Path) -> Recording:
         return rec
 
 
+class IndexedReader:
+    """Random access through the MCAP summary: reads only the chunks that hold what is asked.
+
+    Needs a complete file (with summary); `open_indexed` returns None for a file cut short.
+    """
+
+    def __init__(self, path: Path, stream, summary) -> None:
+        self.path, self._stream, self.summary = path, stream, summary
+        self.topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+        for ci in summary.chunk_indexes:
+            if ci.uncompressed_size > RECORD_SIZE_LIMIT or ci.compressed_size > RECORD_SIZE_LIMIT:
+                raise RecordingError(f"{path}: chunk at offset {ci.chunk_start_offset} declares an oversized chunk")
+
+    def close(self) -> None:
+        self._stream.close()
+
+    def message_count(self, topic: str) -> int:
+        counts = self.summary.statistics.channel_message_counts if self.summary.statistics else {}
+        return sum(n for cid, n in counts.items() if self.topics.get(cid) == topic)
+
+    def messages(self, topics: tuple[str, ...], start: int | None = None, end: int | None = None):
+        """(topic, decoded message) for `topics` with start <= log_time < end, in file order."""
+        wanted = {cid for cid, t in self.topics.items() if t in topics}
+        for ci in self.summary.chunk_indexes:
+            if start is not None and ci.message_end_time < start or end is not None and ci.message_start_time >= end:
+                continue
+            if ci.message_index_offsets and not wanted & set(ci.message_index_offsets):
+                continue
+            self._stream.seek(ci.chunk_start_offset + 1 + 8, io.SEEK_SET)
+            try:
+                chunk = Chunk.read(ReadDataStream(self._stream))
+                records = _chunk_records(chunk, f"chunk at offset {ci.chunk_start_offset}")
+            except CRCValidationError:
+                raise RecordingError(f"{self.path}: CRC check failed in the chunk at offset {ci.chunk_start_offset}") from None
+            except (EndOfFile, struct.error, McapError) as e:
+                raise RecordingError(f"{self.path}: unreadable chunk at offset {ci.chunk_start_offset} ({e})") from None
+            except FormatError as e:
+                raise RecordingError(f"{self.path}: {e}") from None
+            for r in records:
+                if isinstance(r, Message) and r.channel_id in wanted:
+                    if (start is None or r.log_time >= start) and (end is None or r.log_time < end):
+                        try:
+                            yield self.topics[r.channel_id], _decode(self.topics[r.channel_id], r.data)
+                        except FormatError as e:
+                            raise RecordingError(f"{self.path}: {e}") from None
+
+
+def open_indexed(path: str | Path) -> IndexedReader | None:
+    """An IndexedReader on a complete recording, or None when it has no usable summary."""
+    path = Path(path)
+    stream = open_mcap(path)
+    try:
+        summary = SeekingReader(stream, record_size_limit=RECORD_SIZE_LIMIT).get_summary()
+    except (McapError, EndOfFile, struct.error, InvalidMagic, OSError, ValueError):
+        summary = None
+    if summary is None or not summary.chunk_indexes:
+        stream.close()
+        return None
+    return IndexedReader(path, stream, summary)
+
+
 def _dispatch(rec: Recording, topic: str, msg, parts, started):
     if topic == "/run/started":
-        if msg.format_version > FORMAT_VERSION:
-            raise RecordingError(
-                f"{rec.path}: recording format {msg.format_version} is newer than this reader's {FORMAT_VERSION}; "
-                "upgrade gaps-toolkit"
-            )
         started = codec.decode_run_started(msg)
         rec.events.append(started)
     elif started is None:

@@ -1,0 +1,84 @@
+"""Compare two recordings message by message (all topics but the wall clock)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import json
+import struct
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message, Metadata
+
+from recorders.mcap_reader import iter_records, open_mcap
+from recorders.schema import NS_PER_ITERATION, WALL_CLOCK_TOPIC
+
+
+@dataclass
+class DiffResult:
+    identical: bool
+    iteration: int | None = None  # first iteration whose recorded data differ (-1: only the run's start)
+    topic: str | None = None
+    detail: str = ""
+    config_differences: dict | None = None  # setting -> [value in A, value in B]
+
+    def as_dict(self) -> dict:
+        return {"identical": self.identical, "iteration": self.iteration, "topic": self.topic, "detail": self.detail,
+                "config_differences": self.config_differences or {}}
+
+
+START_TOPICS = ("/run/started",)  # compared through the config, reported separately
+
+
+def _messages(path: Path, config: dict):
+    """(topic, log_time, data) of every message but the wall clock and the run's start, in file order."""
+    topics: dict[int, str] = {}
+    with open_mcap(path) as stream:
+        try:
+            for record in iter_records(stream):
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Metadata) and record.name == "gaps.run":
+                    config.update(json.loads(record.metadata.get("config_json", "{}")))
+                elif isinstance(record, Message):
+                    topic = topics.get(record.channel_id, "?")
+                    if topic != WALL_CLOCK_TOPIC and topic not in START_TOPICS:
+                        yield topic, record.log_time, record.data
+        except (EndOfFile, struct.error, McapError) as e:  # a file cut short ends here
+            yield "end of file (cut short)", -1, type(e).__name__.encode()
+
+
+def _iteration(log_time: int) -> int:
+    return log_time // NS_PER_ITERATION - 1
+
+
+def _first_difference(left, right) -> DiffResult | None:
+    while True:
+        x, y = next(left, None), next(right, None)
+        if x is None and y is None:
+            return None
+        if x is None or y is None:
+            longer, other = (y, "first") if x is None else (x, "second")
+            return DiffResult(False, _iteration(longer[1]), longer[0], f"the {other} recording ends before this message")
+        if x[:2] != y[:2]:
+            first = x if x[1] <= y[1] else y
+            return DiffResult(False, _iteration(first[1]), first[0], f"different messages: {x[0]} vs {y[0]}")
+        if x[2] != y[2]:
+            return DiffResult(False, _iteration(x[1]), x[0], "same message, different content")
+
+
+def diff(a: str | Path, b: str | Path) -> DiffResult:
+    """Identical, or the first iteration and topic where two recordings' data differ, plus the
+    settings whose values differ."""
+    config_a: dict = {}
+    config_b: dict = {}
+    first = _first_difference(_messages(Path(a), config_a), _messages(Path(b), config_b))
+    settings = {k: [config_a.get(k), config_b.get(k)] for k in sorted(set(config_a) | set(config_b))
+                if config_a.get(k) != config_b.get(k)}
+    if first is None and not settings:
+        return DiffResult(True)
+    if first is None:
+        first = DiffResult(False, -1, "/run/started", "only the settings differ")
+    first.config_differences = settings
+    return first

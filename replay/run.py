@@ -1,0 +1,203 @@
+"""A recorded run, opened for questions: metadata, iterations, epochs, policies, split searches.
+
+`open_run(path)` uses the MCAP summary of a complete file to read only the chunks a question
+needs (one chunk per iteration), so `policy_at(iteration=k)` of a long run decodes one
+iteration. A file cut short by a crash has no summary; it is read front to back once instead
+(every complete iteration), and `complete` is False with the reason in `problem`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import SeekingReader
+
+from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
+from gaps.partition import Partition
+from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
+from recorders import codec
+from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordingError, open_indexed, read_recording
+from recorders.schema import ITERATION_TOPICS, FormatError, log_time
+
+
+@dataclass(frozen=True)
+class Epoch:
+    """Iterations first..last (inclusive) ran with one partition; an expansion ended it at `last`."""
+
+    index: int
+    first_iteration: int
+    last_iteration: int
+    partition: Partition | None
+    ended_by_split: bool
+
+
+def rebuild_policy(started: RunStarted, params: np.ndarray, partition: Partition | None):
+    """The `gaps` policy object for flat parameters `params` under the run's policy family."""
+    sigma = started.config.sigma
+    if started.policy_kind == "linear":
+        return LinearGaussian(np.asarray(params, dtype=float).reshape(started.action_dim, started.state_dim), sigma)
+    if partition is None:
+        raise RecordingError("a piecewise policy without a partition in the record")
+    theta = np.asarray(params, dtype=float).reshape(-1, started.params_per_region)
+    if theta.shape[0] != partition.n_regions:
+        raise RecordingError(f"{theta.shape[0]} parameter rows for {partition.n_regions} regions")
+    base = Softmax(started.discrete_actions) if started.base_family == "softmax" else GaussianMean(started.action_dim, sigma)
+    return PiecewisePolicy(partition, theta, base)
+
+
+class Run:
+    def __init__(self, path: str | Path) -> None:
+        try:
+            self._open(Path(path))
+        except FormatError as e:
+            raise RecordingError(f"{path}: {e}") from None
+
+    def _open(self, path: Path) -> None:
+        self.path = path
+        self._index = open_indexed(self.path)
+        self._events = None
+        if self._index is not None:
+            self.complete, self.problem = True, ""
+            small = [m for m in self._index.messages(("/run/started", "/split/applied", "/run/finished"))]
+            events = []
+            for topic, msg in small:
+                if topic == "/run/started":
+                    events.append(codec.decode_run_started(msg))
+                elif topic == "/split/applied":
+                    events.append(codec.decode_split_applied(msg))
+                else:
+                    events.append(codec.decode_run_finished(msg))
+            with open(self.path, "rb") as f:
+                self.metadata = {m.name: dict(m.metadata) for m in SeekingReader(f, record_size_limit=RECORD_SIZE_LIMIT).iter_metadata()}
+            self.n_iterations = min(self._index.message_count(t) for t in ITERATION_TOPICS)
+        else:
+            rec = read_recording(self.path)
+            self.complete, self.problem, self.metadata = rec.complete, rec.problem, rec.metadata
+            self._events = rec.events
+            events = [e for e in rec.events if isinstance(e, (RunStarted, SplitApplied, RunFinished))]
+            self.n_iterations = len(rec.iterations)
+            self._iterations = {e.iteration: e for e in rec.iterations}
+        started = [e for e in events if isinstance(e, RunStarted)]
+        if not started:
+            raise RecordingError(f"{self.path}: no /run/started message; not a GAPS recording")
+        self.started: RunStarted = started[0]
+        self.config = self.started.config
+        # Splits decided at an iteration that did not complete are not part of the record.
+        self.splits: list[SplitApplied] = [e for e in events if isinstance(e, SplitApplied) and e.iteration < self.n_iterations]
+        finished = [e for e in events if isinstance(e, RunFinished)]
+        self.finished: RunFinished | None = finished[0] if finished else None
+
+    def close(self) -> None:
+        if self._index is not None:
+            self._index.close()
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- structure ---------------------------------------------------------------------------
+
+    @property
+    def expansions(self) -> list[int]:
+        """Iterations whose batch decided an expansion."""
+        return [s.iteration for s in self.splits]
+
+    @property
+    def epochs(self) -> list[Epoch]:
+        partitions = [self.started.partition] + [s.partition for s in self.splits]
+        starts = [0] + [s.iteration + 1 for s in self.splits]
+        ends = [s.iteration for s in self.splits] + [self.n_iterations - 1]
+        return [
+            Epoch(e, first, last, partitions[e], e < len(self.splits))
+            for e, (first, last) in enumerate(zip(starts, ends))
+        ]
+
+    def partition_at(self, iteration: int) -> Partition | None:
+        """The partition of the policy that collected batch `iteration` (n: the final policy)."""
+        partition = self.started.partition
+        for s in self.splits:
+            if s.iteration < iteration:
+                partition = s.partition
+        return partition
+
+    # -- per-iteration access ----------------------------------------------------------------
+
+    def _check(self, k: int, allow_final: bool = False) -> None:
+        top = self.n_iterations if allow_final else self.n_iterations - 1
+        if not 0 <= k <= top:
+            raise IndexError(f"iteration {k} is outside 0..{top} of {self.path.name}")
+
+    def iteration(self, k: int) -> IterationDone:
+        self._check(k)
+        if self._index is None:
+            return self._iterations[k]
+        parts = {t: m for t, m in self._index.messages(ITERATION_TOPICS, log_time(k), log_time(k) + 1)}
+        if len(parts) != len(ITERATION_TOPICS):
+            raise RecordingError(f"{self.path}: iteration {k} is incomplete in the record")
+        return codec.decode_iteration(parts)
+
+    def batch(self, k: int):
+        return self.iteration(k).batch
+
+    def params_at(self, k: int) -> np.ndarray:
+        """Flat parameters of the policy that collected batch k; k = n_iterations: the final ones."""
+        self._check(k, allow_final=True)
+        last = k == self.n_iterations
+        if self._index is None:
+            it = self._iterations[k - 1] if last else self._iterations[k]
+            return it.params_after if last else it.params_before
+        at = k - 1 if last else k
+        msgs = [m for _, m in self._index.messages(("/iteration/update",), log_time(at), log_time(at) + 1)]
+        if not msgs:
+            raise RecordingError(f"{self.path}: iteration {at} has no /iteration/update message")
+        name = "params_after" if last else "params_before"
+        return codec.decode_array(getattr(msgs[0], name), f"iteration {at}.{name}")
+
+    def policy_at(self, iteration: int | None = None, epoch: int | None = None):
+        """The policy that collected batch `iteration` (n_iterations: the final policy), or the
+        converged policy of `epoch`: the one that acted when its expansion was decided (for the
+        last epoch, the final policy)."""
+        return rebuild_policy(self.started, self.params_at(self.resolve(iteration, epoch)),
+                              self.partition_at(self.resolve(iteration, epoch)))
+
+    def resolve(self, iteration: int | None = None, epoch: int | None = None) -> int:
+        """The iteration index meant by iteration= or epoch= (exactly one of them)."""
+        if (iteration is None) == (epoch is None):
+            raise ValueError("give exactly one of iteration= and epoch=")
+        if iteration is not None:
+            self._check(iteration, allow_final=True)
+            return iteration
+        epochs = self.epochs
+        if not 0 <= epoch < len(epochs):
+            raise IndexError(f"epoch {epoch} is outside 0..{len(epochs) - 1} of {self.path.name}")
+        return epochs[epoch].last_iteration if epochs[epoch].ended_by_split else self.n_iterations
+
+    def searches(self) -> list[SplitSearched]:
+        """Every recorded split search, in order (completed iterations only)."""
+        if self._index is None:
+            found = [e for e in self._events if isinstance(e, SplitSearched)]
+        else:
+            found = [codec.decode_split_search(m, self.started.split_test) for _, m in self._index.messages(("/split/search",))]
+        return [s for s in found if s.iteration < self.n_iterations]
+
+    def J(self) -> np.ndarray:
+        """Batch mean return of every iteration (reads every chunk)."""
+        if self._index is None:
+            return np.array([self._iterations[k].J for k in range(self.n_iterations)])
+        return np.array([m.J for _, m in self._index.messages(("/iteration/scalars",))])
+
+    @property
+    def final_J(self) -> float:
+        if self.finished is not None:
+            return self.finished.final_J
+        if self.n_iterations == 0:
+            return float("nan")
+        return self.iteration(self.n_iterations - 1).J
+
+
+def open_run(path: str | Path) -> Run:
+    return Run(path)

@@ -1,0 +1,138 @@
+"""What if a recorded split search had used other settings? Re-run it on its stored batch.
+
+The search is re-run with the same `gaps` functions on the stored samples, with any of: another
+significance level, another candidate set (more sampled candidates, every visited state in the
+region, an evenly spaced grid), another axis or another region. The report says which
+decisions flip for the recorded candidates and where the chosen threshold moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaps.gpomdp import estimate_gradient
+from gaps.split_search import SplitSearchResult, evaluate_candidates, evaluate_thresholds, region_steps, sample_candidates
+
+from .run import Run
+
+
+@dataclass
+class WhatIf:
+    search_index: int
+    iteration: int
+    region: int
+    axis: int
+    alpha: float
+    candidate_set: str
+    recorded: SplitSearchResult
+    result: SplitSearchResult
+    flips: np.ndarray  # indices of recorded candidates whose validity flips (same candidates only)
+    same_candidates: bool
+
+    def as_dict(self) -> dict:
+        def side(r: SplitSearchResult) -> dict:
+            return {
+                "candidates": len(r.thresholds), "valid": int(r.test.valid.sum()), "found": r.found,
+                "chosen_threshold": r.threshold if r.found else None,
+                "selection_statistic": float(r.norm_left[r.chosen] + r.norm_right[r.chosen]) if r.found else None,
+            }
+        return {
+            "search": self.search_index, "iteration": self.iteration, "region": self.region, "axis": self.axis,
+            "alpha": self.alpha, "candidate_set": self.candidate_set, "recorded": side(self.recorded),
+            "what_if": side(self.result), "same_candidates": self.same_candidates,
+            "flipped_candidates": [int(i) for i in self.flips],
+            "decision_flips": self.recorded.found != self.result.found,
+            "threshold_moves": (self.recorded.found and self.result.found and self.recorded.threshold != self.result.threshold),
+        }
+
+
+def whatif(
+    run: Run,
+    search_index: int,
+    *,
+    alpha: float | None = None,
+    candidates: int | None = None,
+    all_states: bool = False,
+    grid: int | None = None,
+    axis: int | None = None,
+    region: int | None = None,
+    seed: int = 0,
+) -> WhatIf:
+    """Re-run recorded search `search_index` (0-based, in record order) with changed settings."""
+    searches = run.searches()
+    if not 0 <= search_index < len(searches):
+        raise IndexError(f"search {search_index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
+    if sum(x is not None and x is not False for x in (candidates, grid, all_states or None)) > 1:
+        raise ValueError("choose at most one of candidates, all_states and grid")
+    s = searches[search_index]
+    c = run.config
+    k = s.iteration
+    it = run.iteration(k)
+    batch = it.batch
+    policy = run.policy_at(iteration=k)
+    if region is not None and not 0 <= region < policy.n_regions:
+        raise ValueError(f"region {region} is outside 0..{policy.n_regions - 1} at iteration {k}")
+    if axis is not None and not 0 <= axis < run.started.state_dim:
+        raise ValueError(f"axis {axis} is outside 0..{run.started.state_dim - 1}")
+    region = s.result.region if region is None else region
+    axis = s.result.axis if axis is None else axis
+    alpha = s.settings.alpha if alpha is None else alpha
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1); got {alpha}")
+    p = run.started.params_per_region
+    scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
+    grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
+    in_region = region_steps(batch, region)
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
+    same_place = region == s.result.region and axis == s.result.axis
+    if all_states:
+        steps = np.argwhere(in_region).astype(np.int64)
+        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, steps, alpha, s.settings.min_angles)
+        label = f"all {len(steps)} visited states in the region"
+    elif grid is not None:
+        x = batch.states[:, :-1, axis][in_region]
+        thresholds = np.linspace(x.min(), x.max(), grid + 1)[:-1] if len(x) else np.zeros(0)
+        result = evaluate_thresholds(batch, grad.step_terms, region, p, axis, thresholds, alpha, s.settings.min_angles)
+        label = f"grid of {grid} thresholds over the visited range"
+    elif candidates is not None or not same_place:
+        count = s.settings.candidates if candidates is None else candidates
+        steps = sample_candidates(in_region, c.gamma, count, rng)
+        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, steps, alpha, s.settings.min_angles)
+        label = f"{count} candidates sampled with seed {seed}"
+    else:
+        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, s.result.candidate_steps, alpha,
+                                     s.settings.min_angles)
+        label = "the recorded candidates"
+    same = label == "the recorded candidates"
+    flips = np.flatnonzero(result.test.valid != s.result.test.valid) if same else np.zeros(0, dtype=np.int64)
+    return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same)
+
+
+def plot_whatif(w: WhatIf, path) -> None:
+    """PNG: the selection statistic and the CI lower bound along the thresholds, recorded vs what-if."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for r, marker, name in ((w.recorded, "o", "recorded"), (w.result, "x", "what-if")):
+        stat = r.norm_left + r.norm_right
+        colour = np.where(r.test.valid, "tab:green", "tab:gray")
+        top.scatter(r.thresholds, stat, c=colour, marker=marker, s=18, label=f"{name} ({int(r.test.valid.sum())} valid)")
+        bottom.scatter(r.thresholds, r.test.ci_low, c=colour, marker=marker, s=18)
+        if r.found:
+            top.axvline(r.threshold, color="tab:red" if name == "what-if" else "tab:blue", ls="--", lw=1,
+                        label=f"{name} split at {r.threshold:.4g}")
+    bottom.axhline(np.pi / 2, color="k", lw=0.8)
+    bottom.text(bottom.get_xlim()[0], np.pi / 2, " pi/2: valid above", va="bottom", fontsize=8)
+    top.set_ylabel("||g_left|| + ||g_right||")
+    bottom.set_ylabel("CI lower bound of the mean angle")
+    bottom.set_xlabel(f"threshold on axis {w.axis} (region {w.region})")
+    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}  "
+                  f"(green: valid)", fontsize=9)
+    top.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

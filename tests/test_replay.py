@@ -1,0 +1,278 @@
+"""Replay: rebuild policies, re-check decisions, what-if, evaluate, diff, robust reading, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+from mcap_protobuf.schema import register_schema
+
+from gaps import Config, ListRecorder, train
+from gaps.events import IterationDone, RunStarted, SplitApplied, SplitSearched, Tee
+from gaps.policies import GaussianMean, PiecewisePolicy
+from recorders.mcap_reader import RecordingError
+from recorders.mcap_recorder import McapRecorder
+from recorders.schema import CLASSES, encode_array
+from replay.diff import diff
+from replay.recheck import recheck
+from replay.run import open_run
+from replay.whatif import plot_whatif, whatif
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / "recordings" / "sample-lqr1d-gaps.mcap"
+# Several expansions and some failed attempts (retries), so recheck covers both outcomes.
+MANY_SPLITS = Config(env="lqr1d", algo="gaps", iterations=400, optimizer="adam", step_size=0.01,
+                     expansion_retries=50, max_splits=8, seed=2)
+
+
+def write(path, events) -> None:
+    rec = McapRecorder(path, command_line=["test"])
+    for e in events:
+        rec.record(e)
+    rec.close()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "many.mcap"
+    live = ListRecorder()
+    rec = McapRecorder(path, command_line=["test"])
+    train(MANY_SPLITS, Tee(live, rec))
+    rec.close()
+    return path, live
+
+
+def test_recheck_reproduces_every_decision_exactly(recorded):
+    path, live = recorded
+    run = open_run(path)
+    report = recheck(run)
+    assert report.ok, report.differences[:5]
+    assert report.expansions == len(live.of(SplitApplied)) >= 4
+    attempts = {e.iteration for e in live.of(SplitSearched)}
+    assert report.attempts == len(attempts) > report.expansions  # failed attempts were re-checked too
+    assert report.searches == len(live.of(SplitSearched))
+    assert 0 <= report.lemma_max_relative_error < 1e-12
+
+
+def test_policy_at_epoch_equals_the_live_policy(recorded):
+    path, live = recorded
+    run = open_run(path)
+    started = live.of(RunStarted)[0]
+    splits = live.of(SplitApplied)
+    by_iteration = {e.iteration: e for e in live.of(IterationDone)}
+    partitions = [started.partition] + [s.partition for s in splits]
+    base = GaussianMean(1, MANY_SPLITS.sigma)
+    live_policies = [PiecewisePolicy(partitions[e], by_iteration[s.iteration].params_before.reshape(-1, 1), base)
+                     for e, s in enumerate(splits)]
+    last = by_iteration[MANY_SPLITS.iterations - 1]
+    live_policies.append(PiecewisePolicy(partitions[-1], last.params_after.reshape(-1, 1), base))
+    assert len(run.epochs) == len(live_policies)
+    states = np.linspace(-6, 6, 501)[:, None]
+    for e, expected in enumerate(live_policies):
+        got = run.policy_at(epoch=e)
+        assert got.partition.equals(expected.partition)
+        np.testing.assert_array_equal(got.theta, expected.theta)
+        a1, r1 = got.act(states, np.random.default_rng(np.random.SeedSequence(e)))
+        a2, r2 = expected.act(states, np.random.default_rng(np.random.SeedSequence(e)))
+        np.testing.assert_array_equal(a1, a2)
+        np.testing.assert_array_equal(r1, r2)
+
+
+def test_policy_at_iteration_and_batch(recorded):
+    path, live = recorded
+    run = open_run(path)
+    iterations = live.of(IterationDone)
+    for k in (0, 1, 57, 123, 399):
+        np.testing.assert_array_equal(run.policy_at(iteration=k).params, iterations[k].params_before)
+        np.testing.assert_array_equal(run.batch(k).states, iterations[k].batch.states)
+    np.testing.assert_array_equal(run.policy_at(iteration=400).params, iterations[-1].params_after)
+    with pytest.raises(IndexError):
+        run.policy_at(iteration=401)
+    np.testing.assert_array_equal(run.J(), [e.J for e in iterations])
+
+
+def test_recheck_reports_tampering(tmp_path, recorded):
+    _, live = recorded
+    events = list(live.events)
+    i = next(j for j, e in enumerate(events) if isinstance(e, SplitSearched) and e.result.found)
+    s = events[i]
+    p = s.result.test.rayleigh_p.copy()
+    p[s.result.chosen] *= 1.5
+    events[i] = dataclasses.replace(s, result=dataclasses.replace(s.result, test=dataclasses.replace(s.result.test, rayleigh_p=p)))
+    path = tmp_path / "tampered.mcap"
+    write(path, events)
+    report = recheck(open_run(path))
+    assert not report.ok
+    assert any(d.iteration == s.iteration and "rayleigh_p" in d.detail for d in report.differences)
+    # A changed reward changes the recomputed gradient.
+    j = next(j for j, e in enumerate(live.events) if isinstance(e, IterationDone) and e.iteration == s.iteration)
+    it = live.events[j]
+    rewards = it.batch.rewards.copy()
+    rewards[0, 0] += 1.0
+    events = list(live.events)
+    events[j] = dataclasses.replace(it, batch=dataclasses.replace(it.batch, rewards=rewards))
+    path = tmp_path / "tampered2.mcap"
+    write(path, events)
+    report = recheck(open_run(path))
+    assert any(d.iteration == s.iteration and "gradient" in d.detail for d in report.differences)
+
+
+def test_whatif_with_recorded_settings_reproduces_the_decision(recorded):
+    path, live = recorded
+    run = open_run(path)
+    recorded_searches = live.of(SplitSearched)
+    for index in range(len(recorded_searches)):
+        w = whatif(run, index)
+        r = recorded_searches[index].result
+        assert w.result.chosen == r.chosen and w.same_candidates and len(w.flips) == 0
+        np.testing.assert_array_equal(w.result.test.ci_low, r.test.ci_low)
+
+
+def test_whatif_alpha_near_zero_and_supersets(recorded, tmp_path):
+    path, live = recorded
+    run = open_run(path)
+    found = [i for i, s in enumerate(live.of(SplitSearched)) if s.result.found]
+    for index in found:
+        assert not whatif(run, index, alpha=1e-12).result.test.valid.any()
+        w = whatif(run, index, all_states=True)
+        rec = w.recorded
+        best_recorded = (rec.norm_left + rec.norm_right)[rec.test.valid].max()
+        best_all = (w.result.norm_left + w.result.norm_right)[w.result.test.valid].max()
+        assert best_all >= best_recorded  # every recorded candidate is a visited state
+    w = whatif(run, found[0], grid=40, alpha=0.2)
+    plot_whatif(w, tmp_path / "w.png")
+    assert (tmp_path / "w.png").read_bytes()[:4] == b"\x89PNG"
+    other_axis = whatif(run, found[0], candidates=200, seed=3)
+    assert len(other_axis.result.thresholds) == 200 and not other_axis.same_candidates
+
+
+def test_diff_same_and_different_seed(tmp_path):
+    cfg = Config(env="lqr1d", algo="gaps", iterations=15, seed=0)
+    for name, c in (("a", cfg), ("b", cfg), ("c", dataclasses.replace(cfg, seed=1))):
+        rec = McapRecorder(tmp_path / f"{name}.mcap", command_line=[name])  # command lines differ: ignored
+        train(c, rec)
+        rec.close()
+    assert diff(tmp_path / "a.mcap", tmp_path / "b.mcap").identical
+    d = diff(tmp_path / "a.mcap", tmp_path / "c.mcap")
+    assert not d.identical and d.iteration == 0 and d.config_differences == {"seed": [0, 1]}
+
+
+def test_cut_short_recording_still_answers(tmp_path, recorded):
+    path, live = recorded
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    run = open_run(cut)
+    assert not run.complete and run.problem
+    n = run.n_iterations
+    assert 0 < n < MANY_SPLITS.iterations
+    iterations = live.of(IterationDone)
+    np.testing.assert_array_equal(run.policy_at(iteration=n - 1).params, iterations[n - 1].params_before)
+    np.testing.assert_array_equal(run.policy_at(iteration=n).params, iterations[n - 1].params_after)
+    assert all(s.iteration < n for s in run.splits)
+    assert recheck(run).ok
+
+
+def test_crc_corruption_names_where(tmp_path, recorded):
+    data = bytearray(recorded[0].read_bytes())
+    data[len(data) // 3] ^= 0x55
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="CRC"):
+        run = open_run(bad)  # the damaged chunk may be one open() does not read...
+        recheck(run)  # ...but re-checking reads every iteration
+        for k in range(run.n_iterations):
+            run.iteration(k)
+
+
+def _raw_mcap(path, messages):
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="gaps", library="test")
+        channels = {}
+        for topic, msg in messages:
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic, "protobuf", register_schema(w, type(msg)))
+            w.add_message(channels[topic], log_time=0, data=msg.SerializeToString(), publish_time=0)
+        w.finish()
+
+
+def test_foreign_newer_crafted_and_missing_topic_files(tmp_path, recorded):
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"PK\x03\x04 this is a zip file")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        open_run(foreign)
+    started = next(e for e in recorded[1].events if isinstance(e, RunStarted))
+    from recorders import codec
+
+    newer = codec.encode_run_started(started, "<f8", 1)
+    newer.format_version = 99
+    _raw_mcap(tmp_path / "newer.mcap", [("/run/started", newer)])
+    with pytest.raises(RecordingError, match="newer"):
+        open_run(tmp_path / "newer.mcap")
+    crafted = codec.encode_run_started(started, "<f8", 1)
+    crafted.initial_params.CopyFrom(CLASSES["Array"](dtype="<f8", shape=[1 << 40, 1 << 30], data=b"\0" * 8))
+    _raw_mcap(tmp_path / "crafted.mcap", [("/run/started", crafted)])
+    with pytest.raises(RecordingError, match="exceeds"):
+        open_run(tmp_path / "crafted.mcap")
+    _raw_mcap(tmp_path / "other.mcap", [("/iteration/scalars", CLASSES["IterationScalars"](iteration=0))])
+    with pytest.raises(RecordingError, match="/run/started"):
+        open_run(tmp_path / "other.mcap")
+    garbage = CLASSES["Array"](dtype="<f8", shape=[2], data=encode_array(np.zeros(2)).data)
+    _raw_mcap(tmp_path / "mismatch.mcap", [("/run/started", garbage)])  # wrong message type on the topic
+    with pytest.raises(RecordingError):
+        open_run(tmp_path / "mismatch.mcap")
+
+
+def test_sample_recording_rechecks_cleanly():
+    report = recheck(open_run(SAMPLE))
+    assert report.ok and report.expansions >= 2
+
+
+def gaps_cli(*args, cwd=None):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120,
+                          cwd=cwd, env=env)
+
+
+def test_cli_replay_commands(recorded, tmp_path):
+    path = str(recorded[0])
+    info = json.loads(gaps_cli("replay", "info", path, "--json").stdout)
+    assert info["iterations"] == 400 and info["complete"] and len(info["expansions_at"]) == info["epochs"] - 1
+    for e in range(info["epochs"]):
+        out = gaps_cli("replay", "policy", path, "--epoch", str(e), "--json")
+        assert out.returncode == 0
+        d = json.loads(out.stdout)
+        assert set(d) == {"iteration", "sigma", "regions"} and len(d["regions"]) == e + 1
+        assert d["regions"][0]["low"] == [None] and d["regions"][-1]["high"] == [None] or e > 0
+        for r in d["regions"]:
+            assert set(r) == {"low", "high", "theta"} and len(r["theta"]) == 1
+    assert gaps_cli("replay", "recheck", path).returncode == 0
+    ev = json.loads(gaps_cli("replay", "evaluate", path, "--epoch", "0", "--episodes", "500", "--seed", "1", "--json").stdout)
+    assert ev["episodes"] == 500 and ev["ci95"][0] < ev["J"] < ev["ci95"][1]
+    wi = gaps_cli("replay", "whatif", path, "--search", "0", "--alpha", "0.2", "--plot", str(tmp_path / "p.png"))
+    assert wi.returncode == 0 and (tmp_path / "p.png").exists()
+    assert gaps_cli("replay", "diff", path, path).returncode == 0
+    for bad in (["replay", "info", str(tmp_path / "nope.mcap")], ["replay", "policy", path, "--epoch", "99"],
+                ["replay", "policy", path], ["replay", "whatif", path, "--search", "999"]):
+        result = gaps_cli(*bad)
+        assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, (bad, result.stderr)
+        assert "Traceback" not in result.stderr
+
+
+def test_cli_recheck_fails_on_tampered_file(tmp_path, recorded):
+    _, live = recorded
+    events = list(live.events)
+    i = next(j for j, e in enumerate(events) if isinstance(e, SplitSearched) and e.result.found)
+    s = events[i]
+    events[i] = dataclasses.replace(s, result=dataclasses.replace(s.result, chosen=(s.result.chosen + 1) % len(s.result.thresholds)))
+    write(tmp_path / "t.mcap", events)
+    result = gaps_cli("replay", "recheck", str(tmp_path / "t.mcap"))
+    assert result.returncode == 1 and "differences" in result.stdout
