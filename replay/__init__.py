@@ -1,1 +1,18 @@
-"""Reading recordings back (rebuild policies, re-check splits)."""
+"""Reading recordings back: rebuild policies, re-check split decisions, what-if, diff.
+
+    import replay
+    run = replay.open("recordings/sample-lqr1d-gaps.mcap")
+    run.policy_at(epoch=1), run.batch(10), run.searches()
+    replay.recheck(run).ok
+
+See docs/replay.md.
+"""
+
+from .diff import diff
+from .recheck import recheck
+from .run import Epoch, Run, open_run, rebuild_policy
+from .whatif import plot_whatif, whatif
+
+open = open_run  # noqa: A001 - `replay.open(path)` reads as intended
+
+__all__ = ["Epoch", "Run", "diff", "open", "open_run", "plot_whatif", "rebuild_policy", "recheck", "whatif"]
