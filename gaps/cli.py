@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 import types
@@ -34,7 +35,7 @@ samples, Lemma 3.1) point in significantly opposite directions, and repeats.
 """
 
 
-EVALUATION_EPISODES = 10_000
+EVALUATION_STEPS = 100_000  # budget of the final evaluation: 10000 LQR episodes, 500 of Ant
 
 
 class _Parser(argparse.ArgumentParser):
@@ -89,8 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
                      help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
     rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
+    rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
+                     "(see docs/rerun.md); the MCAP record is written either way")
     train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     _add_replay_parser(sub)
+    sub.add_parser("envs", help="list the environments and their presets (appendix C)",
+                   description="The environments and the settings their presets fill in.")
+    view = sub.add_parser("view", help="open the Rerun viewer on a run (RUN.rrd, RUN.mcap or RUN)",
+                          description="Open the Rerun viewer on a run: a .rrd, a .mcap (its .rrd, or one built from "
+                          "it) or the common stem. The native viewer needs a display; --web serves the web viewer "
+                          "on 127.0.0.1 and prints the URL to open.")
+    view.add_argument("run", metavar="RUN")
+    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
+    view.add_argument("--port", type=int, help="web viewer port (default: 9090, or a free one)")
     return parser
 
 
@@ -140,9 +152,43 @@ def _add_replay_parser(sub) -> None:
     which(p)
     p.add_argument("--episodes", type=int, required=True, metavar="N")
     p.add_argument("--seed", type=int, required=True, metavar="S")
+    p = command("to-rerun", "build the Rerun view (.rrd) of a recording, through the same code as live recording")
+    p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("-o", "--out", metavar="OUT.rrd", help="default: RUN.rrd next to RUN.mcap")
+    p.add_argument("--force", action="store_true", help="overwrite an existing OUT.rrd")
     p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
     p.add_argument("a", metavar="A.mcap")
     p.add_argument("b", metavar="B.mcap")
+
+
+class StopRequest:
+    """Ctrl-C during training: the first one stops after the current iteration is recorded,
+    a second one stops at once. Placed last in the recorder chain, it raises KeyboardInterrupt
+    only once every recorder has the completed iteration, so the record ends cleanly."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "StopRequest":
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ngaps train: stopping after this iteration (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    def record(self, event) -> None:
+        if self.requested and isinstance(event, IterationDone):
+            raise KeyboardInterrupt
+
+    def close(self) -> None:
+        pass
 
 
 class ProgressPrinter:
@@ -204,18 +250,35 @@ def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
     if c.algo == "gaps":
         stopped = f"; expansion stopped: {result.expansion_stopped}" if result.expansion_stopped else ""
         lines.append(f"  expansions: {result.n_splits} at iterations {result.split_iterations}{stopped}")
-    env = make_env(c.env)
+    env = make_env(c.env, threads=c.threads)
     if c.env.startswith("lqr") and c.algo == "gpomdp":
         exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
         lines.append(f"  exact J of the final policy: {exact:.4f}")
     else:
-        ev = evaluate(env, result.policy, EVALUATION_EPISODES, c.horizon, c.gamma, seed=c.seed + 1_000_003)
+        episodes = int(np.clip(EVALUATION_STEPS // c.horizon, 100, 10_000))
+        ev = evaluate(env, result.policy, episodes, c.horizon, c.gamma, seed=c.seed + 1_000_003)
         low, high = ev.ci95
         lines.append(f"  J of the final policy ({ev.episodes} fresh episodes): {ev.J:.4f}  95% CI [{low:.4f}, {high:.4f}]")
     if c.env.startswith("lqr"):
         _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
         lines.append(f"  best linear policy (exact): {best:.4f}")
     return "\n".join(lines)
+
+
+def _envs() -> int:
+    from .envs import ENV_NAMES, env_preset
+
+    print(f"{'env':12s} {'dS':>4s} {'dA':>4s} {'iterations':>10s} {'H':>5s} {'gamma':>6s}  {'gpomdp step':>12s}  gaps step")
+    for name in ENV_NAMES:
+        shown = "lqr1d" if name == "lqr<k>d" else name
+        if name in ("lqr1d", "lqr2d"):
+            continue
+        env, p = make_env(shown, threads=1), env_preset(shown)
+        dims = ("k", "k") if name == "lqr<k>d" else (str(env.state_dim), str(env.action_dim))
+        print(f"{name:12s} {dims[0]:>4s} {dims[1]:>4s} {p.iterations:10d} {p.horizon:5d} {p.gamma:6g}  "
+              f"{'adam ' + format(p.gpomdp_step, 'g'):>12s}  {p.gaps_optimizer} {p.gaps_step:g}")
+    print("N = 100 trajectories per iteration for every preset; lqr1d and lqr2d are lqr<k>d with k = 1, 2.")
+    return 0
 
 
 def _recording_path(args, config) -> Path:
@@ -238,7 +301,7 @@ def _train(args: argparse.Namespace) -> int:
         print(f"gaps train: error: {e}", file=sys.stderr)
         return 2
     printer = ProgressPrinter(quiet=args.quiet)
-    recorder, path = printer, None
+    recorder, path, rrd_path = printer, None, None
     if not args.no_record:
         from recorders.mcap_recorder import McapRecorder, RecordingExists
 
@@ -246,20 +309,31 @@ def _train(args: argparse.Namespace) -> int:
         if not path.parent.is_dir():
             print(f"gaps train: error: directory {path.parent} does not exist", file=sys.stderr)
             return 2
+        command_line = ["gaps", *sys.argv[1:]]
+        sinks = []
         try:
-            mcap = McapRecorder(path, force=args.force, record_dtype=args.record_dtype, compression=args.compression,
-                                command_line=["gaps", *sys.argv[1:]])
-        except RecordingExists as e:
-            print(f"gaps train: error: {e}", file=sys.stderr)
+            sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
+                                      compression=args.compression, command_line=command_line))
+            if not args.no_rerun:
+                from recorders.rerun_recorder import RerunRecorder, rerun_path_for
+
+                rrd_path = rerun_path_for(path)
+                sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line))
+        except (RecordingExists, OSError) as e:
+            for sink in sinks:
+                sink.close()
+                sink.path.unlink(missing_ok=True)  # created just now by this run: nothing lost
+            message = str(e) if isinstance(e, RecordingExists) else f"cannot write {e.filename or path}: {e.strerror}"
+            print(f"gaps train: error: {message}", file=sys.stderr)
             return 2
-        except OSError as e:
-            print(f"gaps train: error: cannot write {path}: {e.strerror}", file=sys.stderr)
-            return 2
-        recorder = Tee(printer, mcap)
-        print(f"gaps train: recording to {path}", file=sys.stderr)
+        recorder = Tee(*sinks, printer)
+        also = f" (view: {rrd_path})" if rrd_path else ""
+        print(f"gaps train: recording to {path}{also}", file=sys.stderr)
     t0 = time.monotonic()
+    stop = StopRequest()
     try:
-        result = train(config, recorder)
+        with stop:
+            result = train(config, Tee(recorder, stop))
     except TrainingDiverged as e:
         print(f"gaps train: diverged: {e}", file=sys.stderr)
         return 1
@@ -273,6 +347,8 @@ def _train(args: argparse.Namespace) -> int:
     print(_summary(result, printer, time.monotonic() - t0))
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    if rrd_path is not None:
+        print(f"  rerun view: {rrd_path} ({rrd_path.stat().st_size / 1e6:.2f} MB); open it with: gaps view {rrd_path}")
     return 0
 
 
@@ -286,6 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "train":
             return _train(args)
+        if args.command == "envs":
+            return _envs()
+        if args.command == "view":
+            from recorders.rerun_view import view
+
+            return view(args.run, web=args.web, web_port=args.port)
         if args.command == "replay":
             from replay.cli import run_command
 

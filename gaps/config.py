@@ -11,7 +11,7 @@ import math
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from .envs import UnknownEnvironment, env_preset, make_env
+from .envs import UnknownEnvironment, env_preset, make_env, preset_table
 from .gpomdp import BASELINES, ESTIMATORS
 from .optim import OPTIMIZERS, STEP_SCHEDULES
 
@@ -32,7 +32,9 @@ def _opt(default, help: str, choices=None):
 
 @dataclass(frozen=True)
 class Config:
-    env: str = _opt("lqr1d", "environment: lqr1d, lqr2d, lqr<k>d (any k), two-state")
+    env: str = _opt("lqr1d", "environment: lqr1d, lqr2d, lqr<k>d (any k), two-state, minigolf, swimmer "
+                    "(Swimmer-v4), halfcheetah (HalfCheetah-v4), ant (Ant-v4). Presets (paper, appendix C; "
+                    f"N = 100): {preset_table()} (default: lqr1d)")
     algo: str = _opt("gaps", "algorithm: gaps (piecewise-constant policy, adaptive partition) or "
                      "gpomdp (linear Gaussian policy, fixed space)", ALGORITHMS)
     iterations: int | None = _opt(None, "number of policy-gradient iterations, one batch each; default: the preset")
@@ -68,6 +70,9 @@ class Config:
     max_epoch_iterations: int | None = _opt(None, "attempt an expansion after this many iterations of an "
                                             "epoch even if not converged (default: never)")
     seed: int = _opt(0, "seed of the run's numpy SeedSequence")
+    threads: int = _opt(0, "simulation threads of the MuJoCo tasks (swimmer, halfcheetah, ant); 0 means all "
+                        "cores. Results do not depend on it: the batched engine is bit-identical at any "
+                        "thread count")
 
     def resolved(self) -> "Config":
         """A copy with every None filled from the environment preset; validates first."""
@@ -118,6 +123,7 @@ class Config:
             (self.max_epoch_iterations is None or self.max_epoch_iterations >= 1,
              f"max_epoch_iterations must be >= 1; got {self.max_epoch_iterations}"),
             (self.seed >= 0, f"seed must be >= 0; got {self.seed}"),
+            (self.threads >= 0, f"threads must be >= 0 (0: all cores); got {self.threads}"),
             (not (env.discrete_actions and self.algo == "gpomdp"),
              f"{self.env} has discrete actions; the linear Gaussian policy of gpomdp needs continuous ones (use --algo gaps)"),
         ]
@@ -147,6 +153,9 @@ class Config:
         steps = self.batch * (horizon + 1)
         per_step = env.state_dim + env.action_dim * (env.state_dim + 2)  # states, actions, scores, terms
         needed = 8 * 8 * steps * per_step + 8 * 6 * self.candidates * self.batch * max(env.action_dim, 1)
+        engine = getattr(env, "memory_estimate", None)  # the MuJoCo tasks' simulation state
+        if engine is not None:
+            needed += engine(self.batch)
         if needed > MEMORY_BUDGET:
             raise ConfigError(
                 f"batch {self.batch} x horizon {horizon} x candidates {self.candidates} on {self.env} needs about "

@@ -114,6 +114,58 @@ class TwoState:
         return self._state.copy(), rewards, np.ones(len(s), dtype=bool)
 
 
+@dataclass
+class Minigolf:
+    """Minigolf (Penner 2002; Tirinzoni et al. 2019), N balls putted at once.
+
+    The state is the distance x to the hole, x0 ~ U[0, 20]. The drawn action (putt strength)
+    is clipped to [1e-5, 5]; the ball gets speed u = a * putter_length * (1 + eps) with
+    eps ~ N(0, 0.3^2) truncated to |eps| <= 1, and rolls u^2 / (2 d) towards (and past) the
+    hole, d = 5/7 * friction * 9.81. Reward on the state *before* the step: x > 0 costs -1
+    and the episode goes on; -4 <= x <= 0 (in the hole) gives 0 and the episode ends; x < -4
+    (overshot) gives -100 and ends. Terminal states stay terminal (x never grows).
+    """
+
+    name: str = "minigolf"
+    state_dim: int = 1
+    action_dim: int = 1
+    discrete_actions: int = 0
+    min_pos: float = 0.0
+    max_pos: float = 20.0
+    min_action: float = 1e-5
+    max_action: float = 5.0
+    putter_length: float = 1.0
+    friction: float = 0.131
+    noise_std: float = 0.3
+    hole_low: float = -4.0  # x in [hole_low, 0] is in the hole
+
+    @property
+    def deceleration(self) -> float:
+        return 5.0 / 7.0 * self.friction * 9.81
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._state = rng.uniform(self.min_pos, self.max_pos, size=(n, 1))
+        return self._state.copy()
+
+    def _putt_noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """eps ~ N(0, noise_std^2) truncated to [-1, 1], by redrawing the rejected ones."""
+        eps = self.noise_std * rng.standard_normal(n)
+        bad = np.abs(eps) > 1.0
+        while bad.any():
+            eps[bad] = self.noise_std * rng.standard_normal(int(bad.sum()))
+            bad = np.abs(eps) > 1.0
+        return eps
+
+    def step(self, actions, rng):
+        x = self._state[:, 0]
+        a = np.clip(actions[:, 0], self.min_action, self.max_action)
+        u = a * self.putter_length * (1.0 + self._putt_noise(len(x), rng))
+        rewards = np.where(x > 0, -1.0, np.where(x < self.hole_low, -100.0, 0.0))
+        terminated = x <= 0
+        self._state = (x - u**2 / (2.0 * self.deceleration))[:, None]
+        return self._state.copy(), rewards, terminated
+
+
 @dataclass(frozen=True)
 class EnvPreset:
     """Paper settings for one task (section 6 and appendix C, gamma from the public scripts)."""
@@ -129,8 +181,17 @@ class EnvPreset:
 _LQR_PRESET = EnvPreset(iterations=1000, horizon=10, gamma=0.9, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant")
 # Not in the paper: a small constant step for the section-5 example (one-step episodes, gamma = 1).
 _TWO_STATE_PRESET = EnvPreset(iterations=200, horizon=1, gamma=1.0, gpomdp_step=0.1, gaps_step=0.1, gaps_optimizer="constant")
+# Appendix C, tables 2 (iterations "Epoch", N = 100, H) and 3 (step sizes); gamma 0.995 from the
+# public scripts (../shared/REFERENCE.md).
+_PRESETS = {
+    "minigolf": EnvPreset(iterations=1000, horizon=200, gamma=0.995, gpomdp_step=0.1, gaps_step=0.01, gaps_optimizer="constant"),
+    "swimmer": EnvPreset(iterations=1000, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant"),
+    "halfcheetah": EnvPreset(iterations=1000, horizon=100, gamma=0.995, gpomdp_step=0.01, gaps_step=1.0, gaps_optimizer="adam"),
+    "ant": EnvPreset(iterations=1500, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.0001, gaps_optimizer="constant"),
+}
+MUJOCO_ENVS = ("swimmer", "halfcheetah", "ant")  # gymnasium's Swimmer-v4, HalfCheetah-v4, Ant-v4
 
-ENV_NAMES = ("lqr1d", "lqr2d", "lqr<k>d", "two-state")
+ENV_NAMES = ("lqr1d", "lqr2d", "lqr<k>d", "two-state", "minigolf", *MUJOCO_ENVS)
 _LQR_NAME = re.compile(r"^lqr([1-9][0-9]*)d$")
 MAX_LQR_DIM = 1000
 
@@ -139,8 +200,16 @@ class UnknownEnvironment(ValueError):
     pass
 
 
-def make_env(name: str) -> BatchEnv:
-    """Build an environment by name: 'lqr1d', 'lqr2d', any 'lqr<k>d', or 'two-state'."""
+def _unknown(name: str) -> UnknownEnvironment:
+    return UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
+
+
+def make_env(name: str, threads: int = 0) -> BatchEnv:
+    """Build an environment by name: 'lqr1d', 'lqr2d', any 'lqr<k>d', 'two-state', 'minigolf',
+    'swimmer', 'halfcheetah' or 'ant'.
+
+    threads: simulation threads of the MuJoCo tasks (0: all cores); the others ignore it.
+    """
     m = _LQR_NAME.match(name)
     if m:
         if int(m.group(1)) > MAX_LQR_DIM:
@@ -148,7 +217,13 @@ def make_env(name: str) -> BatchEnv:
         return LQR(state_dim=int(m.group(1)))
     if name == "two-state":
         return TwoState()
-    raise UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    if name == "minigolf":
+        return Minigolf()
+    if name in MUJOCO_ENVS:
+        from .mujoco_envs import MujocoBatchEnv  # noqa: PLC0415 - loads MuJoCo only when asked
+
+        return MujocoBatchEnv(name, threads=threads)
+    raise _unknown(name)
 
 
 def env_preset(name: str) -> EnvPreset:
@@ -156,4 +231,16 @@ def env_preset(name: str) -> EnvPreset:
         return _LQR_PRESET
     if name == "two-state":
         return _TWO_STATE_PRESET
-    raise UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    if name in _PRESETS:
+        return _PRESETS[name]
+    raise _unknown(name)
+
+
+def preset_table() -> str:
+    """One line per named environment with its preset, for help texts."""
+    named = {"lqr<k>d": _LQR_PRESET, "two-state": _TWO_STATE_PRESET, **_PRESETS}
+    return "; ".join(
+        f"{name}: {p.iterations} iterations, H={p.horizon}, gamma={p.gamma}, gpomdp adam {p.gpomdp_step:g}, "
+        f"gaps {p.gaps_optimizer} {p.gaps_step:g}"
+        for name, p in named.items()
+    )

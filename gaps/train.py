@@ -86,7 +86,7 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
     """Train with `config`; events go to `recorder`. Raises ConfigError, TrainingDiverged."""
     config = config.resolved()
     recorder = recorder or NullRecorder()
-    env = make_env(config.env)
+    env = make_env(config.env, threads=config.threads)
     policy = initial_policy(config, env)
     p = policy.params_per_region
     optimizer = make_optimizer(

@@ -142,7 +142,7 @@ def cmd_evaluate(args) -> int:
         k = _resolve(run, args)
         policy = run.policy_at(iteration=k)
         c = run.config
-    ev = evaluate(make_env(c.env), policy, args.episodes, c.horizon, c.gamma, args.seed)
+    ev = evaluate(make_env(c.env, threads=c.threads), policy, args.episodes, c.horizon, c.gamma, args.seed)
     low, high = ev.ci95
     d = {"iteration": k, "episodes": ev.episodes, "seed": args.seed, "J": ev.J, "ci95": [low, high]}
     if args.json:
@@ -166,7 +166,16 @@ def cmd_diff(args) -> int:
     return 0 if result.identical else 1
 
 
+def cmd_to_rerun(args) -> int:
+    from recorders.rerun_view import to_rerun
+
+    out = to_rerun(args.run, out=args.out, force=args.force)
+    print(f"wrote {out}")
+    return 0
+
+
 COMMANDS = {
+    "to-rerun": cmd_to_rerun,
     "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
     "evaluate": cmd_evaluate, "diff": cmd_diff,
 }
@@ -176,7 +185,7 @@ def run_command(args) -> int:
     """Run a replay subcommand; readable one-line errors with exit code 2."""
     try:
         return COMMANDS[args.replay_command](args)
-    except RecordingError as e:
+    except (RecordingError, FileExistsError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except (IndexError, ValueError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
