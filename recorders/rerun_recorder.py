@@ -256,9 +256,12 @@ class RerunRecorder:
     def _blueprint(self, rrb, e: RunStarted):
         series = rrb.Vertical(
             rrb.TimeSeriesView(origin="metrics/J", name="Return J"),
-            rrb.TimeSeriesView(origin="metrics", contents=["metrics/grad_norm", "metrics/step_size"], name="Gradient norm and step size"),
+            rrb.TimeSeriesView(origin="metrics/grad_norm", name="Gradient norm"),
+            rrb.TimeSeriesView(origin="metrics/step_size", name="Step size"),
             rrb.TimeSeriesView(origin="size", name="Regions and parameters"),
-            rrb.TimeSeriesView(origin="split_test", name="Split test p-values"),
+            rrb.TimeSeriesView(origin="split_test", contents=["split_test/p_min", "split_test/p_chosen", "split_test/alpha"],
+                               name="Split test: Rayleigh p-values and alpha"),
+            rrb.TimeSeriesView(origin="split_test/valid_candidates", name="Valid candidates per search"),
         )
         state_name = {1: "Policy: action mean over the state (x: s, y: mean action)",
                       2: "Partition (x: s[0], y: s[1]; colour: action mean)"}.get(
@@ -501,7 +504,8 @@ class RerunRecorder:
             lengths = [n for _, ls in self._b_policy for n in ls]
             strips = _strips_array(rr, pts, lengths)
             n_curves = len(self._b_policy[0][1])
-            palette = np.array([[230, 230, 230, 255], [255, 170, 0, 255], [0, 200, 255, 255], [200, 100, 255, 255]], np.uint8)
+            # Saturated colours that read on both the light and the dark viewer theme.
+            palette = np.array([[255, 140, 0, 255], [0, 170, 120, 255], [0, 140, 255, 255], [200, 60, 220, 255]], np.uint8)
             colors = np.tile(palette[np.arange(n_curves) % len(palette)], (len(self._b_policy), 1))
             cols = rr.LineStrips2D.columns(strips=strips, colors=colors, radii=np.full(len(lengths), -1.5, np.float32))
             rec.send_columns("state/plot/policy", indexes=v_index, columns=cols.partition([len(ls) for _, ls in self._b_policy]))

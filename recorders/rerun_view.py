@@ -99,6 +99,29 @@ def _free_port(preferred: int) -> int:
     raise ViewError("no free TCP port on 127.0.0.1")
 
 
+def _port(asked: int | None, default: int, what: str) -> int:
+    """The port asked for (an error if it is busy), or the default, or a free one."""
+    if asked is None:
+        return _free_port(default)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", asked))
+        except OSError:
+            raise ViewError(f"port {asked} on 127.0.0.1 ({what}) is busy; choose another with --port") from None
+    return asked
+
+
+def _die_with_parent() -> None:
+    """In the viewer's child process: get SIGTERM when gaps dies, so no server is left behind."""
+    try:
+        import ctypes
+        import signal as _signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, _signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def web_url(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url={quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}"
 
@@ -123,14 +146,16 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
                 if not has_display():
                     raise ViewError("no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer")
                 return subprocess.call([rerun_cli(), str(rrd)])
-            wp = _free_port(DEFAULT_WEB_PORT if web_port is None else web_port)
-            gp = _free_port(DEFAULT_GRPC_PORT if grpc_port is None else grpc_port)
+            wp = _port(web_port, DEFAULT_WEB_PORT, "web viewer")
+            gp = _port(grpc_port, DEFAULT_GRPC_PORT, "data")
             command = web_command(rrd, wp, gp)
         except (ViewError, RecordingExists) as e:
             print(f"gaps view: error: {e}", file=stream)
             return 2
         print(f"gaps view: serving {rrd} on 127.0.0.1; open {web_url(wp, gp)}  (Ctrl-C stops)", file=stream, flush=True)
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        preexec = _die_with_parent if sys.platform.startswith("linux") else None
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                   preexec_fn=preexec)
         try:
             _, err = process.communicate()
         except KeyboardInterrupt:
