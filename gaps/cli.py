@@ -310,12 +310,22 @@ def _train(args: argparse.Namespace) -> int:
             print(f"gaps train: error: directory {path.parent} does not exist", file=sys.stderr)
             return 2
         command_line = ["gaps", *sys.argv[1:]]
+        from recorders.rerun_recorder import rerun_path_for
+
+        targets = [path] if args.no_rerun else [path, rerun_path_for(path)]
+        for target in targets:  # check everything before anything is created or truncated
+            if target.is_dir():
+                print(f"gaps train: error: {target} is a directory", file=sys.stderr)
+                return 2
+            if target.exists() and not args.force:
+                print(f"gaps train: error: {target} exists; refusing to overwrite it (use --force)", file=sys.stderr)
+                return 2
         sinks = []
         try:
             sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
                                       compression=args.compression, command_line=command_line))
             if not args.no_rerun:
-                from recorders.rerun_recorder import RerunRecorder, rerun_path_for
+                from recorders.rerun_recorder import RerunRecorder
 
                 rrd_path = rerun_path_for(path)
                 sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line))
@@ -344,7 +354,11 @@ def _train(args: argparse.Namespace) -> int:
         return 130
     finally:
         recorder.close()
-    print(_summary(result, printer, time.monotonic() - t0))
+    try:
+        print(_summary(result, printer, time.monotonic() - t0))
+    except KeyboardInterrupt:
+        print("\ngaps train: interrupted during the final evaluation; the recording is complete", file=sys.stderr)
+        return 130
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
     if rrd_path is not None:

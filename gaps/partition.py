@@ -40,6 +40,47 @@ class Partition:
             region=np.array([0], dtype=np.int64),
         )
 
+    def validate(self, max_state_dim: int = 100_000) -> None:
+        """Raise ValueError unless the arrays form a binary tree whose leaves number the regions.
+
+        Used on partitions read from files: a cycle or a dangling child would make `locate`
+        and `boxes` loop or fail.
+        """
+        n = len(self.axis)
+        if not 1 <= self.state_dim <= max_state_dim:
+            raise ValueError(f"state_dim {self.state_dim} out of range")
+        if n == 0 or any(len(a) != n for a in (self.threshold, self.left, self.right, self.region)):
+            raise ValueError("node arrays of different lengths")
+        leaf = self.axis < 0
+        if (self.axis >= self.state_dim).any() or (self.axis[leaf] != -1).any():
+            raise ValueError("split axis out of range")
+        inner = ~leaf
+        if (self.left[leaf] != -1).any() or (self.right[leaf] != -1).any() or (self.region[inner] != -1).any():
+            raise ValueError("leaf/inner node fields inconsistent")
+        if not np.isfinite(self.threshold[inner]).all():
+            raise ValueError("non-finite threshold")
+        children = np.concatenate([self.left[inner], self.right[inner]])
+        if not np.array_equal(np.sort(children), np.arange(1, n)):
+            raise ValueError("not a tree: every node but the root must be exactly one node's child")
+        seen, frontier = 1, [0]  # each node has one parent; all reachable from the root = no cycle
+        visited = np.zeros(n, dtype=bool)
+        visited[0] = True
+        while frontier:
+            nxt = []
+            for node in frontier:
+                if not leaf[node]:
+                    for c in (self.left[node], self.right[node]):
+                        if visited[c]:
+                            raise ValueError("not a tree: a node is reached twice")
+                        visited[c] = True
+                        nxt.append(int(c))
+            seen += len(nxt)
+            frontier = nxt
+        if seen != n:
+            raise ValueError("not a tree: some nodes are not reachable from the root")
+        if not np.array_equal(np.sort(self.region[leaf]), np.arange(leaf.sum())):
+            raise ValueError("leaf region indices are not 0..M-1")
+
     @property
     def n_regions(self) -> int:
         return int((self.region >= 0).sum())

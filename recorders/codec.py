@@ -7,7 +7,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from gaps.config import Config
+from gaps.config import Config, ConfigError
+from gaps.envs import make_env
 from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched, SplitTestSettings
 from gaps.partition import Partition
 from gaps.rollout import Batch
@@ -41,7 +42,14 @@ def decode_partition(msg, where: str = "partition") -> Partition:
     n = len(arrays["axis"])
     if any(a.shape != (n,) for a in arrays.values()) or n == 0:
         raise FormatError(f"{where}: node arrays of different lengths")
-    return Partition(state_dim=int(msg.state_dim), **arrays)
+    if any(arrays[k].dtype.kind != "i" for k in ("axis", "left", "right", "region")):
+        raise FormatError(f"{where}: node indices are not integers")
+    partition = Partition(state_dim=int(msg.state_dim), **arrays)
+    try:
+        partition.validate()
+    except ValueError as e:
+        raise FormatError(f"{where}: {e}") from None
+    return partition
 
 
 # -- events ---------------------------------------------------------------------------------
@@ -74,10 +82,20 @@ def decode_run_started(msg) -> RunStarted:
         raise FormatError(f"recording format {msg.format_version} is newer than this reader's {FORMAT_VERSION}; "
                           "upgrade gaps-toolkit")
     try:
-        config = Config.from_dict(json.loads(msg.config_json))
+        settings = json.loads(msg.config_json)
+        if not isinstance(settings, dict):
+            raise ValueError("config_json is not an object")
+        config = Config.from_dict(settings)
+        config.validate()  # also bounds the resources a replay of it would need
         split_test = SplitTestSettings(**json.loads(msg.split_test_json))
-    except (ValueError, TypeError) as e:
-        raise FormatError(f"run started: unreadable config ({e})") from None
+    except ConfigError as e:
+        raise FormatError(f"run started: the recorded config is not valid here ({e}); "
+                          "if it names unknown settings, the file comes from a newer gaps-toolkit") from None
+    except (ValueError, TypeError, RecursionError) as e:
+        raise FormatError(f"run started: unreadable config ({type(e).__name__}: {str(e)[:200]})") from None
+    env = make_env(config.env, threads=1)
+    if (msg.state_dim, msg.action_dim, msg.discrete_actions) != (env.state_dim, env.action_dim, env.discrete_actions):
+        raise FormatError(f"run started: dimensions {msg.state_dim}/{msg.action_dim} do not match {config.env}")
     return RunStarted(
         config=config,
         env_name=msg.env_name,

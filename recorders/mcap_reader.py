@@ -9,10 +9,13 @@ arrays are validated before they are allocated (`recorders.schema.decode_array`)
 from __future__ import annotations
 
 import io
+import os
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import zstandard
 from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
@@ -26,7 +29,9 @@ from . import codec
 from .schema import CLASSES, ITERATION_TOPICS, PACKAGE, TOPICS, FormatError
 
 MAGIC = b"\x89MCAP0\r\n"
-RECORD_SIZE_LIMIT = 1 << 31  # refuse records (and decompressed chunks) above 2 GiB instead of allocating them
+RECORD_SIZE_LIMIT = 1 << 31  # refuse records above 2 GiB instead of allocating them
+MAX_CHUNK_BYTES = 1 << 28  # one iteration per chunk: an Ant-size iteration is ~6 MB uncompressed
+MAX_COMPRESSION_RATIO = 200  # our data compresses by 1.1-3x; far more is a decompression bomb
 
 
 class RecordingError(ValueError):
@@ -63,10 +68,24 @@ def open_mcap(path: Path):
 
 
 def _chunk_records(chunk: Chunk, where: str) -> list:
-    """The records of a chunk, CRC-checked; its declared size is checked before decompressing."""
-    if chunk.uncompressed_size > RECORD_SIZE_LIMIT:
-        raise FormatError(f"{where}: chunk declares {chunk.uncompressed_size} bytes uncompressed")
-    return breakup_chunk(chunk, validate_crc=True)
+    """The records of a chunk, CRC-checked; sizes are checked before anything is decompressed.
+
+    Our writer always stores chunk CRCs, so a chunk without one is refused too: a zero CRC
+    would silently turn the check off.
+    """
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise FormatError(f"{where}: chunk declares {chunk.uncompressed_size} bytes uncompressed "
+                          f"(limit {MAX_CHUNK_BYTES})")
+    if chunk.compression and chunk.uncompressed_size > MAX_COMPRESSION_RATIO * max(len(chunk.data), 1) + (1 << 20):
+        raise FormatError(f"{where}: chunk claims a compression ratio above {MAX_COMPRESSION_RATIO}")
+    if chunk.uncompressed_crc == 0:
+        raise FormatError(f"{where}: chunk without CRC")
+    try:
+        return breakup_chunk(chunk, validate_crc=True)
+    except (zstandard.ZstdError, RuntimeError, ValueError) as e:  # RuntimeError: lz4's decoder
+        if isinstance(e, CRCValidationError):
+            raise
+        raise FormatError(f"{where}: chunk cannot be decompressed ({type(e).__name__})") from None
 
 
 def iter_records(stream):
@@ -135,9 +154,12 @@ class IndexedReader:
     def __init__(self, path: Path, stream, summary) -> None:
         self.path, self._stream, self.summary = path, stream, summary
         self.topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+        size = os.fstat(stream.fileno()).st_size
         for ci in summary.chunk_indexes:
-            if ci.uncompressed_size > RECORD_SIZE_LIMIT or ci.compressed_size > RECORD_SIZE_LIMIT:
+            if ci.uncompressed_size > MAX_CHUNK_BYTES or ci.chunk_length > RECORD_SIZE_LIMIT:
                 raise RecordingError(f"{path}: chunk at offset {ci.chunk_start_offset} declares an oversized chunk")
+            if ci.chunk_start_offset + ci.chunk_length > size:
+                raise RecordingError(f"{path}: the index points past the end of the file (chunk at {ci.chunk_start_offset})")
 
     def close(self) -> None:
         self._stream.close()
@@ -160,8 +182,9 @@ class IndexedReader:
                 records = _chunk_records(chunk, f"chunk at offset {ci.chunk_start_offset}")
             except CRCValidationError:
                 raise RecordingError(f"{self.path}: CRC check failed in the chunk at offset {ci.chunk_start_offset}") from None
-            except (EndOfFile, struct.error, McapError) as e:
-                raise RecordingError(f"{self.path}: unreadable chunk at offset {ci.chunk_start_offset} ({e})") from None
+            except (EndOfFile, struct.error, McapError, OSError, MemoryError, ValueError) as e:
+                raise RecordingError(f"{self.path}: unreadable chunk at offset {ci.chunk_start_offset} "
+                                     f"({type(e).__name__})") from None
             except FormatError as e:
                 raise RecordingError(f"{self.path}: {e}") from None
             for r in records:
@@ -179,12 +202,36 @@ def open_indexed(path: str | Path) -> IndexedReader | None:
     stream = open_mcap(path)
     try:
         summary = SeekingReader(stream, record_size_limit=RECORD_SIZE_LIMIT).get_summary()
-    except (McapError, EndOfFile, struct.error, InvalidMagic, OSError, ValueError):
+    except (McapError, EndOfFile, struct.error, InvalidMagic, OSError, ValueError, MemoryError):
         summary = None
     if summary is None or not summary.chunk_indexes:
         stream.close()
         return None
-    return IndexedReader(path, stream, summary)
+    try:
+        _check_summary_crc(path, stream)
+        return IndexedReader(path, stream, summary)
+    except RecordingError:
+        stream.close()
+        raise
+
+
+FOOTER_TAIL = 1 + 8 + 8 + 8 + 4 + len(MAGIC)  # opcode, length, summary_start, summary_offset_start, crc, magic
+
+
+def _check_summary_crc(path: Path, stream) -> None:
+    """The footer's CRC over the summary section (mcap's own reader does not check it)."""
+    size = os.fstat(stream.fileno()).st_size
+    stream.seek(size - FOOTER_TAIL)
+    tail = stream.read(FOOTER_TAIL)
+    summary_start, _, crc = struct.unpack("<QQI", tail[9:29])
+    if crc == 0:
+        raise RecordingError(f"{path}: the summary has no CRC")
+    end = size - len(MAGIC) - 4
+    if not 0 < summary_start <= end or end - summary_start > RECORD_SIZE_LIMIT:
+        raise RecordingError(f"{path}: the footer points outside the file")
+    stream.seek(summary_start)
+    if zlib.crc32(stream.read(end - summary_start)) != crc:
+        raise RecordingError(f"{path}: CRC check failed in the summary section (index, statistics, metadata index)")
 
 
 def _dispatch(rec: Recording, topic: str, msg, parts, started):

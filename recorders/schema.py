@@ -153,7 +153,7 @@ class FormatError(ValueError):
 
 def encode_array(a: np.ndarray, dtype: str | None = None) -> "CLASSES['Array']":
     """An Array message holding `a` exactly (or cast to `dtype`, e.g. '<f4')."""
-    a = np.ascontiguousarray(a)
+    a = np.asarray(a, order="C")  # (np.ascontiguousarray would turn 0-d arrays into 1-d)
     if dtype is not None:
         a = a.astype(dtype)
     if a.dtype.byteorder == ">":

@@ -18,6 +18,9 @@ from .run import open_run
 from .whatif import plot_whatif, whatif
 
 
+MAX_CANDIDATES = 1_000_000
+
+
 def _finite_or_none(x: float):
     return x if math.isfinite(x) else None
 
@@ -54,8 +57,18 @@ def info_dict(run) -> dict:
     }
 
 
+def _no_nan(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_no_nan(v) for v in obj]
+    return obj
+
+
 def _print_json(obj) -> None:
-    print(json.dumps(obj, indent=2, allow_nan=False))
+    print(json.dumps(_no_nan(obj), indent=2, allow_nan=False))  # NaN/inf become null
 
 
 def cmd_info(args) -> int:
@@ -100,9 +113,11 @@ def cmd_recheck(args) -> int:
         _print_json(report.as_dict())
     else:
         verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
-        print(f"{report.path}: {report.attempts} expansion attempts, {report.searches} split searches, "
+        print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
               f"{report.expansions} expansions: {verdict}")
         print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+        if report.note:
+            print(f"  note: {report.note}")
         for d in report.differences[:50]:
             print(f"  iteration {d.iteration}: {d.what}: {d.detail}")
         if len(report.differences) > 50:
@@ -111,6 +126,9 @@ def cmd_recheck(args) -> int:
 
 
 def cmd_whatif(args) -> int:
+    for name, value in (("candidates", args.candidates), ("grid", args.grid)):
+        if value is not None and not 1 <= value <= MAX_CANDIDATES:
+            raise ValueError(f"--{name} must be in 1..{MAX_CANDIDATES}; got {value}")
     with open_run(args.run) as run:
         w = whatif(run, args.search, alpha=args.alpha, candidates=args.candidates, all_states=args.all_states,
                    grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
@@ -138,6 +156,8 @@ def cmd_whatif(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    if not 2 <= args.episodes <= 10_000_000:
+        raise ValueError(f"--episodes must be in 2..10000000; got {args.episodes}")
     with open_run(args.run) as run:
         k = _resolve(run, args)
         policy = run.policy_at(iteration=k)
@@ -187,6 +207,8 @@ def run_command(args) -> int:
         return COMMANDS[args.replay_command](args)
     except (RecordingError, FileExistsError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
+    except OSError as e:
+        print(f"gaps replay: error: {e.filename or ''}: {e.strerror}", file=sys.stderr)
     except (IndexError, ValueError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     return 2

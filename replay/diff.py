@@ -11,7 +11,10 @@ import struct
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata
 
-from recorders.mcap_reader import iter_records, open_mcap
+from mcap.stream_reader import CRCValidationError
+
+from recorders.mcap_reader import RecordingError, iter_records, open_mcap
+from recorders.schema import FormatError
 from recorders.schema import NS_PER_ITERATION, WALL_CLOCK_TOPIC
 
 
@@ -34,19 +37,30 @@ START_TOPICS = ("/run/started",)  # compared through the config, reported separa
 def _messages(path: Path, config: dict):
     """(topic, log_time, data) of every message but the wall clock and the run's start, in file order."""
     topics: dict[int, str] = {}
+    last = 0
     with open_mcap(path) as stream:
         try:
             for record in iter_records(stream):
+                if isinstance(record, Message):
+                    last = record.log_time
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic
                 elif isinstance(record, Metadata) and record.name == "gaps.run":
-                    config.update(json.loads(record.metadata.get("config_json", "{}")))
+                    try:
+                        settings = json.loads(record.metadata.get("config_json", "{}"))
+                    except (ValueError, RecursionError):
+                        settings = None
+                    config.update(settings if isinstance(settings, dict) else {"config_json": "unreadable"})
                 elif isinstance(record, Message):
                     topic = topics.get(record.channel_id, "?")
                     if topic != WALL_CLOCK_TOPIC and topic not in START_TOPICS:
                         yield topic, record.log_time, record.data
-        except (EndOfFile, struct.error, McapError) as e:  # a file cut short ends here
-            yield "end of file (cut short)", -1, type(e).__name__.encode()
+        except (EndOfFile, struct.error, McapError) as e:  # a file cut short ends after its last message
+            yield "end of file (cut short)", last + 1, type(e).__name__.encode()
+        except FormatError as e:
+            raise RecordingError(f"{path}: {e}") from None
+        except CRCValidationError:
+            raise RecordingError(f"{path}: CRC check failed") from None
 
 
 def _iteration(log_time: int) -> int:

@@ -17,12 +17,13 @@ from dataclasses import dataclass, field, fields, is_dataclass
 import numpy as np
 
 from gaps.convergence import ConvergenceTest
-from gaps.events import ListRecorder, SplitSearched
+from gaps.events import ListRecorder, SplitSearched, SplitTestSettings
 from gaps.gpomdp import estimate_gradient
+from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
 from gaps.train import expand
 
-from .run import Run
+from .run import Run, rebuild_policy
 
 
 @dataclass
@@ -38,10 +39,12 @@ class Difference:
 @dataclass
 class RecheckReport:
     path: str
+    iterations: int = 0
     searches: int = 0
     attempts: int = 0
     expansions: int = 0
     lemma_max_relative_error: float = 0.0
+    note: str = ""
     differences: list[Difference] = field(default_factory=list)
 
     @property
@@ -50,9 +53,9 @@ class RecheckReport:
 
     def as_dict(self) -> dict:
         return {
-            "path": self.path, "ok": self.ok, "searches": self.searches, "attempts": self.attempts,
+            "path": self.path, "ok": self.ok, "iterations": self.iterations, "searches": self.searches, "attempts": self.attempts,
             "expansions": self.expansions, "lemma_max_relative_error": self.lemma_max_relative_error,
-            "differences": [d.as_dict() for d in self.differences],
+            "note": self.note, "differences": [d.as_dict() for d in self.differences],
         }
 
 
@@ -71,6 +74,11 @@ def _compare(a, b, path: str, out: list[str]) -> None:
                 out.append(f"{path}: differs, max |difference| {np.nanmax(diff):.3g} at {int((diff > 0).sum())} entries")
             else:
                 out.append(f"{path}: differs at {int((a != b).sum())} entries")
+    elif isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            out.append(f"{path}: keys {sorted(a)} recorded, {sorted(b)} recomputed")
+        for key in set(a) & set(b):
+            _compare(a[key], b[key], f"{path}.{key}", out)
     elif is_dataclass(a):
         for f in fields(a):
             _compare(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}", out)
@@ -81,26 +89,55 @@ def _compare(a, b, path: str, out: list[str]) -> None:
         out.append(f"{path}: {a!r} recorded, {b!r} recomputed")
 
 
-def _attempt_iterations(run: Run, report: RecheckReport) -> set[int]:
-    """Recompute the convergence statistic of every iteration; return where attempts were due."""
+def _walk_iterations(run: Run, report: RecheckReport) -> set[int]:
+    """Every iteration, in order: recompute the gradient from the stored batch, replay the
+    optimizer update and the convergence statistic, and return the iterations where the run's
+    rules called for an expansion attempt."""
     c = run.config
-    if c.algo != "gaps":
-        return set()
-    searched = {s.iteration: s for s in run.searches()}
-    split_at = set(run.expansions)
+    searched = {s.iteration for s in run.searches()}
+    splits = {s.iteration: s for s in run.splits}
     test = ConvergenceTest(c.convergence_window, c.convergence_threshold)
-    expanding = c.max_splits is None or c.max_splits > 0
+    optimizer = make_optimizer(c.optimizer, c.step_size, len(run.started.initial_params), c.adam_beta1, c.adam_beta2,
+                               c.adam_eps)
+    p = run.started.params_per_region
+    expanding = c.algo == "gaps" and (c.max_splits is None or c.max_splits > 0)
     since, failures, n_splits, due_at = 0, 0, 0, set()
+    previous_after = run.started.initial_params
     for k in range(run.n_iterations):
         it = run.iteration(k)
+        found: list[str] = []
+        _compare(previous_after, it.params_before, "parameters (previous params_after vs params_before)", found)
+        policy = rebuild_policy(run.started, it.params_before, run.partition_at(k))
+        batch = it.batch
+        scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
+        grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
+        _compare(it.grad_mean, grad.mean, "gradient.mean", found)
+        _compare(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory", found)
+        _compare(it.baseline, grad.baseline, "gradient.baseline", found)
         stat = test.update(it.grad_mean, it.grad_per_trajectory)
-        if not (stat == it.convergence_statistic or (np.isnan(stat) and np.isnan(it.convergence_statistic))):
-            report.differences.append(Difference(k, "convergence statistic", f"{it.convergence_statistic!r} recorded, {stat!r} recomputed"))
+        _compare(it.convergence_statistic, stat, "convergence statistic", found)
+        params = it.params_before
+        split = splits.get(k)
+        if split is not None:  # replication (the split's own check is in recheck())
+            m = split.region
+            params = np.concatenate([it.params_before, it.params_before[m * p:(m + 1) * p]])
+            _compare(split.params_replicated, params, "split.params_replicated", found)
+            optimizer.grow(np.arange(m * p, (m + 1) * p))
+        elif not np.array_equal(it.grad_applied, it.grad_mean):
+            found.append("grad_applied differs from the gradient without a split")
+        optimizer.step_size = scheduled_step(c.step_size, c.step_schedule, k)
+        _compare(it.step_size, optimizer.step_size, "step size", found)
+        after = optimizer.step(params, it.grad_applied)
+        _compare(it.params_after, after, "update (params_after)", found)
+        _compare(it.optimizer_state, optimizer.state(), "optimizer state", found)
+        previous_after = it.params_after
+        report.differences.extend(Difference(k, "iteration", f) for f in found)
+        report.iterations += 1
         due = test.converged() or (c.max_epoch_iterations is not None and k - since + 1 >= c.max_epoch_iterations)
         if not (expanding and due):
             continue
         due_at.add(k)
-        if k in split_at:
+        if split is not None:
             n_splits, since = n_splits + 1, k + 1
             test.reset()
             if c.max_splits is not None and n_splits >= c.max_splits:
@@ -118,6 +155,9 @@ def _attempt_iterations(run: Run, report: RecheckReport) -> set[int]:
 def recheck(run: Run) -> RecheckReport:
     """Re-run every recorded expansion attempt on its stored batch and compare."""
     report = RecheckReport(str(run.path))
+    if run.metadata.get("gaps.run", {}).get("record_dtype") == "float32":
+        report.note = ("this record stores states and actions in float32, so recomputed gradients differ by "
+                       "rounding: exact re-checking needs a float64 record (the default)")
     c = run.config
     searches = run.searches()
     report.searches = len(searches)
@@ -125,7 +165,7 @@ def recheck(run: Run) -> RecheckReport:
     for s in searches:
         by_iteration.setdefault(s.iteration, []).append(s)
     splits = {s.iteration: s for s in run.splits}
-    due = _attempt_iterations(run, report)
+    due = _walk_iterations(run, report)
     for k in sorted(set(by_iteration) ^ due):
         what = "attempt without a due convergence test" if k in by_iteration else "no attempt where one was due"
         report.differences.append(Difference(k, "attempt timing", what))
@@ -140,11 +180,10 @@ def recheck(run: Run) -> RecheckReport:
             report.differences.append(Difference(k, "regions", "stored region indices differ from the partition's"))
         scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
         grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
-        found: list[str] = []
-        for name in ("mean", "per_trajectory", "baseline"):
-            _compare(getattr(it, "grad_" + name if name != "baseline" else name), getattr(grad, name), f"gradient.{name}", found)
+        found: list[str] = []  # the gradient itself was compared in _walk_iterations
         live = ListRecorder()
-        split = expand(policy, batch, grad, c, recorded[0].settings, it.epoch, k, p, live)
+        settings = SplitTestSettings(c.alpha, c.candidates, c.min_angles)  # from the config, not the record
+        split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
         redone = live.of(SplitSearched)
         if len(redone) != len(recorded):
             found.append(f"{len(recorded)} searches recorded, {len(redone)} recomputed")
@@ -157,7 +196,11 @@ def recheck(run: Run) -> RecheckReport:
         elif split is not None:
             result, post_grad, new_policy = split
             for name, a, b in (("region", recorded_split.region, result.region), ("axis", recorded_split.axis, result.axis),
-                               ("threshold", recorded_split.threshold, result.threshold)):
+                               ("threshold", recorded_split.threshold, result.threshold),
+                               ("new_region", recorded_split.new_region, new_policy.n_regions - 1),
+                               ("new_epoch", recorded_split.new_epoch, it.epoch + 1),
+                               ("grad_left", recorded_split.grad_left, result.grad_left),
+                               ("grad_right", recorded_split.grad_right, result.grad_right)):
                 _compare(a, b, f"split.{name}", found)
             _compare(it.grad_applied, post_grad, "post-split gradient", found)
             if not recorded_split.partition.equals(new_policy.partition):

@@ -8,10 +8,12 @@ iteration. A file cut short by a crash has no summary; it is read front to back 
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import SeekingReader
 
 from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
@@ -69,9 +71,13 @@ class Run:
                     events.append(codec.decode_split_applied(msg))
                 else:
                     events.append(codec.decode_run_finished(msg))
-            with open(self.path, "rb") as f:
-                self.metadata = {m.name: dict(m.metadata) for m in SeekingReader(f, record_size_limit=RECORD_SIZE_LIMIT).iter_metadata()}
-            self.n_iterations = min(self._index.message_count(t) for t in ITERATION_TOPICS)
+            try:
+                with open(self.path, "rb") as f:
+                    reader = SeekingReader(f, record_size_limit=RECORD_SIZE_LIMIT)
+                    self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            except (McapError, EndOfFile, struct.error, OSError, MemoryError, ValueError) as e:
+                raise RecordingError(f"{self.path}: unreadable metadata ({type(e).__name__})") from None
+            self.n_iterations = self._count_iterations()
         else:
             rec = read_recording(self.path)
             self.complete, self.problem, self.metadata = rec.complete, rec.problem, rec.metadata
@@ -88,6 +94,21 @@ class Run:
         self.splits: list[SplitApplied] = [e for e in events if isinstance(e, SplitApplied) and e.iteration < self.n_iterations]
         finished = [e for e in events if isinstance(e, RunFinished)]
         self.finished: RunFinished | None = finished[0] if finished else None
+
+    def _count_iterations(self) -> int:
+        """Iterations present in full: the summary's counts, confirmed by reading the last ones
+        (a second Ctrl-C can leave a counted but incomplete last iteration)."""
+        counts = [self._index.message_count(t) for t in ITERATION_TOPICS]
+        if max(counts) > 0 and min(counts) == 0:
+            missing = [t for t, c in zip(ITERATION_TOPICS, counts) if c == 0]
+            raise RecordingError(f"{self.path}: topic {missing[0]} is missing; not a complete GAPS recording")
+        n = min(counts)
+        while n > 0:
+            found = {t for t, _ in self._index.messages(ITERATION_TOPICS, log_time(n - 1), log_time(n - 1) + 1)}
+            if len(found) == len(ITERATION_TOPICS):
+                break
+            n -= 1
+        return n
 
     def close(self) -> None:
         if self._index is not None:
@@ -147,6 +168,8 @@ class Run:
         """Flat parameters of the policy that collected batch k; k = n_iterations: the final ones."""
         self._check(k, allow_final=True)
         last = k == self.n_iterations
+        if last and self.n_iterations == 0:
+            return self.started.initial_params
         if self._index is None:
             it = self._iterations[k - 1] if last else self._iterations[k]
             return it.params_after if last else it.params_before

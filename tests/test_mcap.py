@@ -282,3 +282,13 @@ def test_flipped_byte_is_a_crc_error(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match="CRC"):
         read_recording(path)
+
+
+def test_round_trip_with_adam_state_keeps_0d_arrays(tmp_path):
+    path = tmp_path / "adam.mcap"
+    events = record_run(path, Config(env="lqr1d", algo="gpomdp", iterations=5, seed=0))
+    rec = read_recording(path)
+    for a, b in zip(events, rec.events):
+        assert_same(a, b)
+    t = rec.iterations[-1].optimizer_state["t"]
+    assert t.shape == () and int(t) == 5

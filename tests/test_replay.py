@@ -20,6 +20,7 @@ from gaps.policies import GaussianMean, PiecewisePolicy
 from recorders.mcap_reader import RecordingError
 from recorders.mcap_recorder import McapRecorder
 from recorders.schema import CLASSES, encode_array
+from replay.cli import info_dict
 from replay.diff import diff
 from replay.recheck import recheck
 from replay.run import open_run
@@ -149,8 +150,8 @@ def test_whatif_alpha_near_zero_and_supersets(recorded, tmp_path):
     w = whatif(run, found[0], grid=40, alpha=0.2)
     plot_whatif(w, tmp_path / "w.png")
     assert (tmp_path / "w.png").read_bytes()[:4] == b"\x89PNG"
-    other_axis = whatif(run, found[0], candidates=200, seed=3)
-    assert len(other_axis.result.thresholds) == 200 and not other_axis.same_candidates
+    resampled = whatif(run, found[0], candidates=200, seed=3)
+    assert len(resampled.result.thresholds) == 200 and not resampled.same_candidates
 
 
 def test_diff_same_and_different_seed(tmp_path):
@@ -223,7 +224,7 @@ def test_foreign_newer_crafted_and_missing_topic_files(tmp_path, recorded):
     with pytest.raises(RecordingError, match="exceeds"):
         open_run(tmp_path / "crafted.mcap")
     _raw_mcap(tmp_path / "other.mcap", [("/iteration/scalars", CLASSES["IterationScalars"](iteration=0))])
-    with pytest.raises(RecordingError, match="/run/started"):
+    with pytest.raises(RecordingError, match="missing|/run/started"):
         open_run(tmp_path / "other.mcap")
     garbage = CLASSES["Array"](dtype="<f8", shape=[2], data=encode_array(np.zeros(2)).data)
     _raw_mcap(tmp_path / "mismatch.mcap", [("/run/started", garbage)])  # wrong message type on the topic
@@ -251,7 +252,10 @@ def test_cli_replay_commands(recorded, tmp_path):
         assert out.returncode == 0
         d = json.loads(out.stdout)
         assert set(d) == {"iteration", "sigma", "regions"} and len(d["regions"]) == e + 1
-        assert d["regions"][0]["low"] == [None] and d["regions"][-1]["high"] == [None] or e > 0
+        lows = sorted((r["low"][0] is not None, r["low"][0] or 0) for r in d["regions"])
+        highs = sorted((r["high"][0] is None, r["high"][0] or 0) for r in d["regions"])
+        assert sum(r["low"] == [None] for r in d["regions"]) == 1 and sum(r["high"] == [None] for r in d["regions"]) == 1
+        assert [v for _, v in lows][1:] == [v for _, v in highs][:-1]  # the intervals tile the line
         for r in d["regions"]:
             assert set(r) == {"low", "high", "theta"} and len(r["theta"]) == 1
     assert gaps_cli("replay", "recheck", path).returncode == 0
@@ -276,3 +280,82 @@ def test_cli_recheck_fails_on_tampered_file(tmp_path, recorded):
     write(tmp_path / "t.mcap", events)
     result = gaps_cli("replay", "recheck", str(tmp_path / "t.mcap"))
     assert result.returncode == 1 and "differences" in result.stdout
+
+
+def _tampered(live, tmp_path, name, change) -> "RecheckReport":
+    events = list(live.events)
+    change(events)
+    path = tmp_path / f"{name}.mcap"
+    write(path, events)
+    return recheck(open_run(path))
+
+
+def test_recheck_catches_settings_history_and_split_tampering(tmp_path, recorded):
+    _, live = recorded
+    searches = [j for j, e in enumerate(live.events) if isinstance(e, SplitSearched)]
+    plain = next(j for j, e in enumerate(live.events) if isinstance(e, IterationDone)
+                 and e.iteration not in {live.events[i].iteration for i in searches})
+
+    def alpha(events):
+        s = events[searches[0]]
+        events[searches[0]] = dataclasses.replace(s, settings=dataclasses.replace(s.settings, alpha=0.5))
+
+    def params(events):
+        it = events[plain]
+        events[plain] = dataclasses.replace(it, params_after=it.params_after + 1e-9)
+
+    def actions(events):
+        it = events[plain]
+        a = it.batch.actions.copy()
+        a[3, 2] += 0.1
+        events[plain] = dataclasses.replace(it, batch=dataclasses.replace(it.batch, actions=a))
+
+    def replicated(events):
+        j = next(j for j, e in enumerate(events) if isinstance(e, SplitApplied))
+        s = events[j]
+        events[j] = dataclasses.replace(s, params_replicated=s.params_replicated * 2, new_region=s.new_region + 1)
+
+    for name, change, where in (("alpha", alpha, "alpha"), ("params", params, "params_after"),
+                                ("actions", actions, "gradient"), ("replicated", replicated, "params_replicated")):
+        report = _tampered(live, tmp_path, name, change)
+        assert not report.ok and any(where in d.detail for d in report.differences), (name, report.differences[:3])
+
+
+def test_flipped_bytes_never_escape_as_tracebacks(tmp_path, recorded):
+    """Any single flipped byte: a clear RecordingError, or a file that still reads and rechecks."""
+    data = recorded[0].read_bytes()
+    rng = np.random.default_rng(np.random.SeedSequence(21))
+    path = tmp_path / "flip.mcap"
+    outcomes = {"error": 0, "ok": 0}
+    for offset in rng.integers(0, len(data), 40):
+        flipped = bytearray(data)
+        flipped[offset] ^= 0xFF
+        path.write_bytes(bytes(flipped))
+        try:
+            run = open_run(path)
+            run.policy_at(iteration=run.n_iterations)
+            run.searches()
+            outcomes["ok"] += 1
+        except RecordingError:
+            outcomes["error"] += 1
+    assert outcomes["error"] > 0
+
+
+def test_cut_before_the_first_iteration_and_empty_runs(tmp_path, recorded):
+    data = recorded[0].read_bytes()
+    empty = 0
+    for size in range(2000, 12000, 500):
+        cut = tmp_path / f"cut{size}.mcap"
+        cut.write_bytes(data[:size])
+        try:
+            run = open_run(cut)
+        except RecordingError as e:
+            assert "/run/started" in str(e)  # cut before the run's start
+            continue
+        assert not run.complete and run.n_iterations <= 1
+        if run.n_iterations == 0:  # the run started, no iteration completed: the initial policy
+            empty += 1
+            np.testing.assert_array_equal(run.policy_at(iteration=0).params, run.started.initial_params)
+            np.testing.assert_array_equal(run.policy_at(epoch=0).params, run.started.initial_params)
+            assert info_dict(run)["iterations"] == 0
+    assert empty > 0
