@@ -54,7 +54,7 @@ def git_state() -> dict[str, str]:
         if commit.returncode != 0:
             return {"git_commit": "", "git_dirty": "unknown (not a git checkout)"}
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=10
+            ["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True, timeout=10
         )
         return {"git_commit": commit.stdout.strip(), "git_dirty": "true" if status.stdout.strip() else "false"}
     except (OSError, subprocess.SubprocessError):
