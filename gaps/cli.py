@@ -389,6 +389,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `gaps replay policy ... | head`: stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except KeyboardInterrupt:  # outside training (start-up, replay): nothing to finish
+        print(f"\ngaps {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 2  # unreachable: argparse rejects unknown commands
 
 

@@ -14,8 +14,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import CRCValidationError
 
 from recorders.mcap_reader import RecordingError, iter_records, open_mcap
-from recorders.schema import FormatError
-from recorders.schema import NS_PER_ITERATION, WALL_CLOCK_TOPIC
+from recorders.schema import FORMAT_VERSION, NS_PER_ITERATION, WALL_CLOCK_TOPIC, FormatError
 
 
 @dataclass
@@ -46,6 +45,10 @@ def _messages(path: Path, config: dict):
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic
                 elif isinstance(record, Metadata) and record.name == "gaps.run":
+                    version = record.metadata.get("format_version", "")
+                    if not version.isdigit() or int(version) > FORMAT_VERSION:
+                        raise RecordingError(f"{path}: recording format {version!r} is not one this reader knows "
+                                             f"(up to {FORMAT_VERSION})")
                     try:
                         settings = json.loads(record.metadata.get("config_json", "{}"))
                     except (ValueError, RecursionError):
@@ -88,6 +91,9 @@ def diff(a: str | Path, b: str | Path) -> DiffResult:
     config_a: dict = {}
     config_b: dict = {}
     first = _first_difference(_messages(Path(a), config_a), _messages(Path(b), config_b))
+    for path, config in ((a, config_a), (b, config_b)):
+        if not config:
+            raise RecordingError(f"{path}: no gaps.run metadata; not a GAPS recording")
     settings = {k: [config_a.get(k), config_b.get(k)] for k in sorted(set(config_a) | set(config_b))
                 if config_a.get(k) != config_b.get(k)}
     if first is None and not settings:
