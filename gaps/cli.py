@@ -198,9 +198,7 @@ class ProgressPrinter:
         self.stream, self.every, self.quiet = stream, every_seconds, quiet
         self.start = self.last = time.monotonic()
         self.total = 0
-        self.started: RunStarted | None = None
         self.last_iteration: IterationDone | None = None
-        self.splits: list[SplitApplied] = []
 
     def _say(self, text: str) -> None:
         if not self.quiet:
@@ -208,7 +206,7 @@ class ProgressPrinter:
 
     def record(self, event) -> None:
         if isinstance(event, RunStarted):
-            self.started, self.total = event, event.config.iterations
+            self.total = event.config.iterations
             c = event.config
             noise = "" if event.discrete_actions else f", sigma={c.sigma:.4g}"
             schedule = "" if c.step_schedule == "constant" else f" ({c.step_schedule})"
@@ -218,7 +216,6 @@ class ProgressPrinter:
                 f"{c.optimizer} step {c.step_size}{schedule}, {c.iterations} iterations, seed {c.seed}"
             )
         elif isinstance(event, SplitApplied):
-            self.splits.append(event)
             self._say(
                 f"  iteration {event.iteration}: split region {event.region} at s[{event.axis}] <= "
                 f"{event.threshold:.4g} -> {event.partition.n_regions} regions"

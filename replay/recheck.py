@@ -18,12 +18,11 @@ import numpy as np
 
 from gaps.convergence import ConvergenceTest
 from gaps.events import ListRecorder, SplitSearched, SplitTestSettings
-from gaps.gpomdp import estimate_gradient
 from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
 from gaps.train import expand
 
-from .run import Run, rebuild_policy
+from .run import Recomputed, Run
 
 
 @dataclass
@@ -89,10 +88,10 @@ def _compare(a, b, path: str, out: list[str]) -> None:
         out.append(f"{path}: {a!r} recorded, {b!r} recomputed")
 
 
-def _walk_iterations(run: Run, report: RecheckReport) -> set[int]:
+def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[int, Recomputed]]:
     """Every iteration, in order: recompute the gradient from the stored batch, replay the
-    optimizer update and the convergence statistic, and return the iterations where the run's
-    rules called for an expansion attempt."""
+    optimizer update and the convergence statistic. Returns the iterations where the run's
+    rules called for an expansion attempt, and the recomputed iterations that have searches."""
     c = run.config
     searched = {s.iteration for s in run.searches()}
     splits = {s.iteration: s for s in run.splits}
@@ -103,14 +102,14 @@ def _walk_iterations(run: Run, report: RecheckReport) -> set[int]:
     expanding = c.algo == "gaps" and (c.max_splits is None or c.max_splits > 0)
     since, failures, n_splits, due_at = 0, 0, 0, set()
     previous_after = run.started.initial_params
+    kept: dict[int, Recomputed] = {}
     for k in range(run.n_iterations):
-        it = run.iteration(k)
+        redone = run.recompute(k)
+        it, grad = redone.iteration, redone.grad
+        if k in searched:
+            kept[k] = redone
         found: list[str] = []
         _compare(previous_after, it.params_before, "parameters (previous params_after vs params_before)", found)
-        policy = rebuild_policy(run.started, it.params_before, run.partition_at(k))
-        batch = it.batch
-        scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
-        grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
         _compare(it.grad_mean, grad.mean, "gradient.mean", found)
         _compare(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory", found)
         _compare(it.baseline, grad.baseline, "gradient.baseline", found)
@@ -149,7 +148,7 @@ def _walk_iterations(run: Run, report: RecheckReport) -> set[int]:
                 expanding = False
         else:
             break  # the record has no attempt where one was due: reported by the caller
-    return due_at
+    return due_at, kept
 
 
 def recheck(run: Run) -> RecheckReport:
@@ -165,21 +164,19 @@ def recheck(run: Run) -> RecheckReport:
     for s in searches:
         by_iteration.setdefault(s.iteration, []).append(s)
     splits = {s.iteration: s for s in run.splits}
-    due = _walk_iterations(run, report)
+    due, recomputed = _walk_iterations(run, report)
     for k in sorted(set(by_iteration) ^ due):
         what = "attempt without a due convergence test" if k in by_iteration else "no attempt where one was due"
         report.differences.append(Difference(k, "attempt timing", what))
     p = run.started.params_per_region
     for k, recorded in sorted(by_iteration.items()):
         report.attempts += 1
-        it = run.iteration(k)
+        redone = recomputed.get(k) or run.recompute(k)  # (a search past a stop the walk broke at)
+        it, policy, grad = redone.iteration, redone.policy, redone.grad
         batch = it.batch
-        policy = run.policy_at(iteration=k)
         regions = policy.partition.locate(batch.states[:, :-1])
         if not np.array_equal(regions[batch.alive], batch.regions[batch.alive]):
             report.differences.append(Difference(k, "regions", "stored region indices differ from the partition's"))
-        scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
-        grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
         found: list[str] = []  # the gradient itself was compared in _walk_iterations
         live = ListRecorder()
         settings = SplitTestSettings(c.alpha, c.candidates, c.min_angles)  # from the config, not the record

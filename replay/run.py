@@ -17,6 +17,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import SeekingReader
 
 from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
+from gaps.gpomdp import GradientEstimate, estimate_gradient
 from gaps.partition import Partition
 from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
 from recorders import codec
@@ -33,6 +34,13 @@ class Epoch:
     last_iteration: int
     partition: Partition | None
     ended_by_split: bool
+
+
+@dataclass(frozen=True)
+class Recomputed:
+    iteration: IterationDone
+    policy: object  # LinearGaussian | PiecewisePolicy
+    grad: GradientEstimate
 
 
 def rebuild_policy(started: RunStarted, params: np.ndarray, partition: Partition | None):
@@ -184,8 +192,17 @@ class Run:
         """The policy that collected batch `iteration` (n_iterations: the final policy), or the
         converged policy of `epoch`: the one that acted when its expansion was decided (for the
         last epoch, the final policy)."""
-        return rebuild_policy(self.started, self.params_at(self.resolve(iteration, epoch)),
-                              self.partition_at(self.resolve(iteration, epoch)))
+        k = self.resolve(iteration, epoch)
+        return rebuild_policy(self.started, self.params_at(k), self.partition_at(k))
+
+    def recompute(self, k: int) -> "Recomputed":
+        """Iteration k as recorded, the policy that acted, and its gradient recomputed from the
+        stored batch with the run's estimator (the inputs of every re-check and what-if)."""
+        it = self.iteration(k)
+        policy = rebuild_policy(self.started, it.params_before, self.partition_at(k))
+        b, c = it.batch, self.config
+        scores = policy.step_scores(b.states[:, :-1], b.actions, b.regions)
+        return Recomputed(it, policy, estimate_gradient(scores, b.rewards, b.alive, c.gamma, c.estimator, c.baseline))
 
     def resolve(self, iteration: int | None = None, epoch: int | None = None) -> int:
         """The iteration index meant by iteration= or epoch= (exactly one of them)."""

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaps.gpomdp import estimate_gradient
 from gaps.split_search import SplitSearchResult, evaluate_candidates, evaluate_thresholds, region_steps, sample_candidates
 
 from .run import Run
@@ -69,9 +68,8 @@ def whatif(
     s = searches[search_index]
     c = run.config
     k = s.iteration
-    it = run.iteration(k)
-    batch = it.batch
-    policy = run.policy_at(iteration=k)
+    redone = run.recompute(k)
+    batch, policy, grad = redone.iteration.batch, redone.policy, redone.grad
     if region is not None and not 0 <= region < policy.n_regions:
         raise ValueError(f"region {region} is outside 0..{policy.n_regions - 1} at iteration {k}")
     if axis is not None and not 0 <= axis < run.started.state_dim:
@@ -82,8 +80,6 @@ def whatif(
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1); got {alpha}")
     p = run.started.params_per_region
-    scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
-    grad = estimate_gradient(scores, batch.rewards, batch.alive, c.gamma, c.estimator, c.baseline)
     in_region = region_steps(batch, region)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
     same_place = region == s.result.region and axis == s.result.axis
