@@ -15,6 +15,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .mujoco_envs import MujocoBatchEnv
+
 
 class BatchEnv(Protocol):
     """What `gaps.rollout` needs from an environment."""
@@ -219,9 +221,7 @@ def make_env(name: str, threads: int = 0) -> BatchEnv:
         return TwoState()
     if name == "minigolf":
         return Minigolf()
-    if name in MUJOCO_ENVS:
-        from .mujoco_envs import MujocoBatchEnv  # noqa: PLC0415 - loads MuJoCo only when asked
-
+    if name in MUJOCO_ENVS:  # (gaps.mujoco_envs loads MuJoCo itself, only when a task is built)
         return MujocoBatchEnv(name, threads=threads)
     raise _unknown(name)
 

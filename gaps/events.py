@@ -9,7 +9,7 @@
 IterationDone closes an iteration: a record that ends after IterationDone(k) holds every
 complete iteration up to k. Events hold numpy arrays; recorders must not mutate them. The
 algorithm never imports a recorder: files, viewers and progress printing live behind this
-protocol (`recorders/`, `gaps.cli`).
+protocol (`recorders/`, `replay.cli`).
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+import gaps
 from gaps.events import Event, IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
 
 from . import codec
@@ -46,8 +47,6 @@ def package_versions() -> dict[str, str]:
 
 def git_state() -> dict[str, str]:
     """Commit and dirty flag of the checkout the `gaps` package runs from, if it is one."""
-    import gaps
-
     root = Path(gaps.__file__).resolve().parent.parent
     try:
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)

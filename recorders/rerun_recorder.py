@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 import uuid
 from dataclasses import asdict
@@ -32,6 +33,8 @@ import numpy as np
 
 from gaps.events import Event, IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
 from gaps.partition import Partition
+
+from .mcap_recorder import RecordingExists, git_state, package_versions
 
 APPLICATION_ID = "gaps"
 ITERATION, EPOCH, SEARCH = "iteration", "epoch", "search"
@@ -66,9 +69,6 @@ RUN_KEYS = ("command_line", "git_commit", "git_dirty")  # of the `gaps.run` meta
 MAX_LABELED_REGIONS = 64
 
 
-from .mcap_recorder import RecordingExists  # noqa: E402  (one error class for both files; gaps.cli catches it)
-
-
 def rerun_path_for(mcap_path: str | os.PathLike) -> Path:
     """PATH.mcap -> PATH.rrd (the view written next to the record)."""
     return Path(mcap_path).with_suffix(".rrd")
@@ -76,10 +76,6 @@ def rerun_path_for(mcap_path: str | os.PathLike) -> Path:
 
 def live_metadata(command_line: list[str] | None = None) -> dict[str, dict[str, str]]:
     """The run metadata of a live run, as the MCAP recorder writes it (gaps.run minus config, gaps.versions)."""
-    import sys
-
-    from .mcap_recorder import git_state, package_versions
-
     return {
         "gaps.run": {"command_line": " ".join(sys.argv if command_line is None else command_line), **git_state()},
         "gaps.versions": package_versions(),

@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 from urllib.parse import quote
 
+from .mcap_reader import read_recording
 from .rerun_recorder import RecordingExists, RerunRecorder, rerun_path_for
 
 DEFAULT_WEB_PORT = 9090
@@ -35,8 +36,6 @@ def to_rerun(mcap_path: str | os.PathLike, out: str | os.PathLike | None = None,
     `out` exists and not `force`. A record cut short (no footer) is converted up to its last
     complete iteration.
     """
-    from .mcap_reader import read_recording
-
     recording = read_recording(mcap_path)
     out = Path(out) if out is not None else rerun_path_for(mcap_path)
     recorder = RerunRecorder(out, force=force, metadata=recording.metadata, **recorder_options)

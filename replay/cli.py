@@ -1,214 +1,388 @@
-"""`gaps replay ...`: the handlers behind the subcommands (argument parsing lives in gaps.cli)."""
+"""The `gaps` command line. `gaps train` flags are generated from `gaps.config.Config`.
+
+This module is the composition root: it wires the algorithm (`gaps`) to the sinks
+(`recorders`) and to the analyses (`replay`). It lives in `replay`, the one package that sits
+above both others, so that every import arrow points one way: gaps <- recorders <- replay.
+"""
 
 from __future__ import annotations
 
-import json
-import math
+import argparse
+import os
+import signal
 import sys
+import time
+import types
+import typing
+from dataclasses import MISSING, fields
+from pathlib import Path
 
 import numpy as np
 
-from gaps.envs import make_env
+from gaps.config import Config, ConfigError
+from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.evaluate import evaluate
-from recorders.mcap_reader import RecordingError
+from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
+from gaps.lqr_exact import best_linear_policy, expected_return
+from gaps.train import TrainingDiverged, train
+from recorders.mcap_recorder import McapRecorder, RecordingExists, default_recording_path
+from recorders.rerun_recorder import RerunRecorder, rerun_path_for
+from recorders.rerun_view import view
 
-from .diff import diff
-from .recheck import recheck
-from .run import open_run
-from .whatif import plot_whatif, whatif
+from .commands import run_command
 
+DESCRIPTION = """\
+GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
 
-MAX_CANDIDATES = 1_000_000
-
-
-def _finite_or_none(x: float):
-    return x if math.isfinite(x) else None
-
-
-def policy_json(run, iteration: int) -> dict:
-    """The documented JSON of a policy; infinite region bounds are null (unbounded)."""
-    policy = run.policy_at(iteration=iteration)
-    if run.started.policy_kind == "linear":
-        return {"iteration": iteration, "sigma": run.config.sigma, "K": policy.K.tolist()}
-    low, high = policy.partition.boxes()
-    sigma = run.config.sigma if run.started.base_family == "gaussian" else None
-    return {
-        "iteration": iteration,
-        "sigma": sigma,
-        "regions": [
-            {"low": [_finite_or_none(float(v)) for v in lo], "high": [_finite_or_none(float(v)) for v in hi],
-             "theta": [float(v) for v in th]}
-            for lo, hi, th in zip(low, high, policy.theta)
-        ],
-    }
+GAPS starts from one constant Gaussian policy over the whole state space, optimizes it with
+GPOMDP until the gradient is indistinguishable from noise, then splits the region whose
+gradient varies most at the state where the post-split gradients (computed from the same
+samples, Lemma 3.1) point in significantly opposite directions, and repeats.
+"""
 
 
-def info_dict(run) -> dict:
-    c = run.config
-    return {
-        "path": str(run.path), "env": c.env, "algo": c.algo, "seed": c.seed, "iterations": run.n_iterations,
-        "iterations_configured": c.iterations, "epochs": len(run.epochs), "expansions_at": run.expansions,
-        "final_J": _finite_or_none(run.final_J),
-        "parameters": int(run.params_at(run.n_iterations).size) if run.n_iterations else int(run.started.initial_params.size),
-        "complete": run.complete, "cut_short": not run.complete, "problem": run.problem,
-        "finished": run.finished.reason if run.finished else None,
-        "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
-        "git_commit": run.metadata.get("gaps.run", {}).get("git_commit", ""),
-    }
+EVALUATION_STEPS = 100_000  # budget of the final evaluation: 10000 LQR episodes, 500 of Ant
 
 
-def _no_nan(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _no_nan(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_no_nan(v) for v in obj]
-    return obj
+class _Parser(argparse.ArgumentParser):
+    """Errors are one line and exit code 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _print_json(obj) -> None:
-    print(json.dumps(_no_nan(obj), indent=2, allow_nan=False))  # NaN/inf become null
+def _field_type(annotation) -> type:
+    """int | None -> int, etc. (annotations are strings under `from __future__ import annotations`)."""
+    hint = typing.get_type_hints(Config)[annotation] if isinstance(annotation, str) else annotation
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    return hint
 
 
-def cmd_info(args) -> int:
-    with open_run(args.run) as run:
-        d = info_dict(run)
-    if args.json:
-        _print_json(d)
-        return 0
-    print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
-    print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
-          f"expansions at iterations: {d['expansions_at']}")
-    print(f"  final J: {d['final_J']}   parameters: {d['parameters']}")
-    state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
-    print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
-    return 0
+def _add_config_flags(parser: argparse.ArgumentParser) -> None:
+    for f in fields(Config):
+        kind = _field_type(f.name)
+        default = f.default if f.default is not MISSING else None
+        shown = "the preset" if default is None else (f"{default:.4g}" if isinstance(default, float) else default)
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=kind,
+            default=default,
+            choices=f.metadata.get("choices"),
+            metavar=None if f.metadata.get("choices") else f.name.upper(),
+            help=f.metadata["help"] if "default:" in f.metadata["help"] else f"{f.metadata['help']} (default: {shown})",
+        )
 
 
-def _resolve(run, args) -> int:
-    return run.resolve(iteration=args.iteration, epoch=args.epoch)
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="gaps", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    train_p = sub.add_parser(
+        "train",
+        help="train a policy with GAPS or GPOMDP",
+        description="Train with GAPS or GPOMDP; progress on stderr, a summary at the end. "
+        "Environment presets (horizon, gamma, step size, iterations) follow the paper's "
+        "appendix C; every flag left at 'the preset' is filled from it.",
+    )
+    _add_config_flags(train_p)
+    rec = train_p.add_argument_group("recording")
+    rec.add_argument("--out", metavar="PATH", help="write the record to PATH.mcap (default: "
+                     "recordings/<env>-<algo>-seed<seed>-<UTC time>.mcap under the current directory)")
+    rec.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    rec.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
+                     help="precision of the recorded states and actions; everything else is always "
+                     "float64 (default: float64, exact)")
+    rec.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                     help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
+    rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
+    rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
+                     "(see docs/rerun.md); the MCAP record is written either way")
+    train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    _add_replay_parser(sub)
+    sub.add_parser("envs", help="list the environments and their presets (appendix C)",
+                   description="The environments and the settings their presets fill in.")
+    view = sub.add_parser("view", help="open the Rerun viewer on a run (RUN.rrd, RUN.mcap or RUN)",
+                          description="Open the Rerun viewer on a run: a .rrd, a .mcap (its .rrd, or one built from "
+                          "it) or the common stem. The native viewer needs a display; --web serves the web viewer "
+                          "on 127.0.0.1 and prints the URL to open.")
+    view.add_argument("run", metavar="RUN")
+    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
+    view.add_argument("--port", type=int, help="web viewer port (default: 9090, or a free one)")
+    return parser
 
 
-def cmd_policy(args) -> int:
-    with open_run(args.run) as run:
-        d = policy_json(run, _resolve(run, args))
-    if args.json:
-        _print_json(d)
-        return 0
-    print(f"policy at iteration {d['iteration']}, sigma {d['sigma']}")
-    if "K" in d:
-        print(f"  K = {np.array(d['K'])}")
-    for m, r in enumerate(d["regions"] if "regions" in d else []):
-        box = ", ".join(f"({'-inf' if lo is None else f'{lo:.4g}'}, {'inf' if hi is None else f'{hi:.4g}'}]"
-                        for lo, hi in zip(r["low"], r["high"]))
-        print(f"  region {m:3d}: {box}   theta {np.round(r['theta'], 5).tolist()}")
-    return 0
+def _add_replay_parser(sub) -> None:
+    replay = sub.add_parser(
+        "replay", help="inspect a recording: rebuild policies, re-check split decisions, what-if, diff",
+        description="Offline analysis of a recording (RUN.mcap). Errors are one line with exit code 2.",
+    )
+    cmds = replay.add_subparsers(dest="replay_command", metavar="SUBCOMMAND", parser_class=_Parser, required=True)
+
+    def command(name: str, help: str):
+        p = cmds.add_parser(name, help=help, description=help)
+        p.add_argument("--json", action="store_true", help="machine-readable output")
+        return p
+
+    def which(p):
+        g = p.add_mutually_exclusive_group(required=True)
+        g.add_argument("--iteration", type=int, metavar="K",
+                       help="the policy that collected batch K (K = number of iterations: the final policy)")
+        g.add_argument("--epoch", type=int, metavar="E",
+                       help="the converged policy of epoch E (the one that acted when its expansion was decided; "
+                       "the final policy for the last epoch)")
+
+    p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
+                "whether the file was cut short")
+    p.add_argument("run", metavar="RUN.mcap")
+    p = command("policy", "the policy at an iteration or epoch; JSON: {iteration, sigma, regions: [{low, high, "
+                "theta}]} (null bounds are unbounded) or {iteration, sigma, K}")
+    p.add_argument("run", metavar="RUN.mcap")
+    which(p)
+    p = command("recheck", "re-run every recorded split decision on its stored batch; exit 0 iff all reproduce exactly")
+    p.add_argument("run", metavar="RUN.mcap")
+    p = command("whatif", "re-run one recorded split search with other settings")
+    p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("--search", type=int, required=True, metavar="N", help="index of the search in record order (0-based)")
+    p.add_argument("--alpha", type=float, help="significance level (default: the recorded one)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--candidates", type=int, metavar="C", help="sample C new candidates (default: the recorded ones)")
+    g.add_argument("--all-states", action="store_true", help="every visited state in the region")
+    g.add_argument("--grid", type=int, metavar="G", help="G evenly spaced thresholds over the visited range")
+    p.add_argument("--axis", type=int, help="another split axis")
+    p.add_argument("--region", type=int, help="another region (at that iteration)")
+    p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
+    p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
+    p = command("evaluate", "fresh rollouts of a rebuilt policy: J with a 95%% CI")
+    p.add_argument("run", metavar="RUN.mcap")
+    which(p)
+    p.add_argument("--episodes", type=int, required=True, metavar="N")
+    p.add_argument("--seed", type=int, required=True, metavar="S")
+    p = command("to-rerun", "build the Rerun view (.rrd) of a recording, through the same code as live recording")
+    p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("-o", "--out", metavar="OUT.rrd", help="default: RUN.rrd next to RUN.mcap")
+    p.add_argument("--force", action="store_true", help="overwrite an existing OUT.rrd")
+    p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
+    p.add_argument("a", metavar="A.mcap")
+    p.add_argument("b", metavar="B.mcap")
 
 
-def cmd_recheck(args) -> int:
-    with open_run(args.run) as run:
-        report = recheck(run)
-    if args.json:
-        _print_json(report.as_dict())
+class StopRequest:
+    """Ctrl-C during training: the first one stops after the current iteration is recorded,
+    a second one stops at once. Placed last in the recorder chain, it raises KeyboardInterrupt
+    only once every recorder has the completed iteration, so the record ends cleanly."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "StopRequest":
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ngaps train: stopping after this iteration (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    def record(self, event) -> None:
+        if self.requested and isinstance(event, IterationDone):
+            raise KeyboardInterrupt
+
+    def close(self) -> None:
+        pass
+
+
+class ProgressPrinter:
+    """A recorder that prints progress lines to a stream (stderr)."""
+
+    def __init__(self, stream=sys.stderr, every_seconds: float = 1.0, quiet: bool = False) -> None:
+        self.stream, self.every, self.quiet = stream, every_seconds, quiet
+        self.start = self.last = time.monotonic()
+        self.total = 0
+        self.last_iteration: IterationDone | None = None
+
+    def _say(self, text: str) -> None:
+        if not self.quiet:
+            print(text, file=self.stream, flush=True)
+
+    def record(self, event) -> None:
+        if isinstance(event, RunStarted):
+            self.total = event.config.iterations
+            c = event.config
+            noise = "" if event.discrete_actions else f", sigma={c.sigma:.4g}"
+            schedule = "" if c.step_schedule == "constant" else f" ({c.step_schedule})"
+            self._say(
+                f"gaps train: {c.algo} on {c.env} (dS={event.state_dim}, dA={event.action_dim}), "
+                f"N={c.batch}, H={c.horizon}, gamma={c.gamma}{noise}, "
+                f"{c.optimizer} step {c.step_size}{schedule}, {c.iterations} iterations, seed {c.seed}"
+            )
+        elif isinstance(event, SplitApplied):
+            self._say(
+                f"  iteration {event.iteration}: split region {event.region} at s[{event.axis}] <= "
+                f"{event.threshold:.4g} -> {event.partition.n_regions} regions"
+            )
+        elif isinstance(event, IterationDone):
+            self.last_iteration = event
+            now = time.monotonic()
+            if now - self.last >= self.every or event.iteration + 1 == self.total:
+                self.last = now
+                rate = (event.iteration + 1) / max(now - self.start, 1e-9)
+                self._say(
+                    f"  [{event.iteration + 1:>{len(str(self.total))}}/{self.total}] J {event.J:10.4g}  "
+                    f"|grad| {event.grad_norm:9.3g}  regions {event.n_regions_after:3d}  "
+                    f"params {len(event.params_after):4d}  {rate:7.1f} it/s"
+                )
+
+    def close(self) -> None:
+        pass
+
+
+def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
+    c = result.config
+    tail = result.J[-min(10, len(result.J)) :]
+    lines = [
+        f"done: {len(result.J)} iterations in {elapsed:.1f} s ({result.reason})",
+        f"  final J (batch mean, last {len(tail)} iterations): {tail.mean():.4f}",
+        f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}",
+    ]
+    if c.algo == "gaps":
+        stopped = f"; expansion stopped: {result.expansion_stopped}" if result.expansion_stopped else ""
+        lines.append(f"  expansions: {result.n_splits} at iterations {result.split_iterations}{stopped}")
+    env = make_env(c.env, threads=c.threads)
+    if c.env.startswith("lqr") and c.algo == "gpomdp":
+        exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
+        lines.append(f"  exact J of the final policy: {exact:.4f}")
     else:
-        verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
-        print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
-              f"{report.expansions} expansions: {verdict}")
-        print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
-        if report.note:
-            print(f"  note: {report.note}")
-        for d in report.differences[:50]:
-            print(f"  iteration {d.iteration}: {d.what}: {d.detail}")
-        if len(report.differences) > 50:
-            print(f"  ... and {len(report.differences) - 50} more (use --json)")
-    return 0 if report.ok else 1
+        episodes = int(np.clip(EVALUATION_STEPS // c.horizon, 100, 10_000))
+        ev = evaluate(env, result.policy, episodes, c.horizon, c.gamma, seed=c.seed + 1_000_003)
+        low, high = ev.ci95
+        lines.append(f"  J of the final policy ({ev.episodes} fresh episodes): {ev.J:.4f}  95% CI [{low:.4f}, {high:.4f}]")
+    if c.env.startswith("lqr"):
+        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
+        lines.append(f"  best linear policy (exact): {best:.4f}")
+    return "\n".join(lines)
 
 
-def cmd_whatif(args) -> int:
-    for name, value in (("candidates", args.candidates), ("grid", args.grid)):
-        if value is not None and not 1 <= value <= MAX_CANDIDATES:
-            raise ValueError(f"--{name} must be in 1..{MAX_CANDIDATES}; got {value}")
-    with open_run(args.run) as run:
-        w = whatif(run, args.search, alpha=args.alpha, candidates=args.candidates, all_states=args.all_states,
-                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
-    if args.plot:
-        plot_whatif(w, args.plot)
-    d = w.as_dict()
-    if args.json:
-        _print_json(d)
-        return 0
-    print(f"search {d['search']} (iteration {d['iteration']}, region {d['region']}, axis {d['axis']}), "
-          f"alpha {d['alpha']}, {d['candidate_set']}")
-    print(f"  {'':10s} {'candidates':>10s} {'valid':>6s} {'split at':>12s} {'||g_l||+||g_r||':>16s}")
-    for name in ("recorded", "what_if"):
-        s = d[name]
-        at = "none" if s["chosen_threshold"] is None else f"{s['chosen_threshold']:.6g}"
-        stat = "" if s["selection_statistic"] is None else f"{s['selection_statistic']:.6g}"
-        print(f"  {name:10s} {s['candidates']:10d} {s['valid']:6d} {at:>12s} {stat:>16s}")
-    if d["same_candidates"]:
-        print(f"  candidates whose validity flips: {d['flipped_candidates'] or 'none'}")
-    print(f"  decision flips: {'yes' if d['decision_flips'] else 'no'}; "
-          f"threshold moves: {'yes' if d['threshold_moves'] else 'no'}")
-    if args.plot:
-        print(f"  plot: {args.plot}")
+def _envs() -> int:
+    print(f"{'env':12s} {'dS':>4s} {'dA':>4s} {'iterations':>10s} {'H':>5s} {'gamma':>6s}  {'gpomdp step':>12s}  gaps step")
+    for name in ENV_NAMES:
+        shown = "lqr1d" if name == "lqr<k>d" else name
+        if name in ("lqr1d", "lqr2d"):
+            continue
+        env, p = make_env(shown, threads=1), env_preset(shown)
+        dims = ("k", "k") if name == "lqr<k>d" else (str(env.state_dim), str(env.action_dim))
+        print(f"{name:12s} {dims[0]:>4s} {dims[1]:>4s} {p.iterations:10d} {p.horizon:5d} {p.gamma:6g}  "
+              f"{'adam ' + format(p.gpomdp_step, 'g'):>12s}  {p.gaps_optimizer} {p.gaps_step:g}")
+    print("N = 100 trajectories per iteration for every preset; lqr1d and lqr2d are lqr<k>d with k = 1, 2.")
     return 0
 
 
-def cmd_evaluate(args) -> int:
-    if not 2 <= args.episodes <= 10_000_000:
-        raise ValueError(f"--episodes must be in 2..10000000; got {args.episodes}")
-    with open_run(args.run) as run:
-        k = _resolve(run, args)
-        policy = run.policy_at(iteration=k)
-        c = run.config
-    ev = evaluate(make_env(c.env, threads=c.threads), policy, args.episodes, c.horizon, c.gamma, args.seed)
-    low, high = ev.ci95
-    d = {"iteration": k, "episodes": ev.episodes, "seed": args.seed, "J": ev.J, "ci95": [low, high]}
-    if args.json:
-        _print_json(d)
-    else:
-        print(f"iteration {k}: J = {ev.J:.6g}  95% CI [{low:.6g}, {high:.6g}]  ({ev.episodes} episodes, seed {args.seed})")
-    return 0
+def _recording_path(args, config) -> Path:
+    if args.out is None:
+        path = default_recording_path(config)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+    path = Path(args.out)
+    return path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
 
 
-def cmd_diff(args) -> int:
-    result = diff(args.a, args.b)
-    if args.json:
-        _print_json(result.as_dict())
-    elif result.identical:
-        print("identical (every message but the wall clock)")
-    else:
-        where = "the run's start" if result.iteration is not None and result.iteration < 0 else f"iteration {result.iteration}"
-        print(f"different: first at {where}, topic {result.topic}: {result.detail}")
-        for key, (x, y) in (result.config_differences or {}).items():
-            print(f"  setting {key}: {x!r} vs {y!r}")
-    return 0 if result.identical else 1
-
-
-def cmd_to_rerun(args) -> int:
-    from recorders.rerun_view import to_rerun
-
-    out = to_rerun(args.run, out=args.out, force=args.force)
-    print(f"wrote {out}")
-    return 0
-
-
-COMMANDS = {
-    "to-rerun": cmd_to_rerun,
-    "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
-    "evaluate": cmd_evaluate, "diff": cmd_diff,
-}
-
-
-def run_command(args) -> int:
-    """Run a replay subcommand; readable one-line errors with exit code 2."""
+def _train(args: argparse.Namespace) -> int:
+    values = {f.name: getattr(args, f.name) for f in fields(Config)}
     try:
-        return COMMANDS[args.replay_command](args)
-    except (RecordingError, FileExistsError) as e:
-        print(f"gaps replay: error: {e}", file=sys.stderr)
-    except OSError as e:
-        print(f"gaps replay: error: {e.filename or ''}: {e.strerror}", file=sys.stderr)
-    except (IndexError, ValueError) as e:
-        print(f"gaps replay: error: {e}", file=sys.stderr)
-    return 2
+        config = Config(**values)
+        resolved = config.resolved()
+    except ConfigError as e:
+        print(f"gaps train: error: {e}", file=sys.stderr)
+        return 2
+    printer = ProgressPrinter(quiet=args.quiet)
+    recorder, path, rrd_path = printer, None, None
+    if not args.no_record:
+        path = _recording_path(args, resolved)
+        if not path.parent.is_dir():
+            print(f"gaps train: error: directory {path.parent} does not exist", file=sys.stderr)
+            return 2
+        command_line = ["gaps", *sys.argv[1:]]
+        targets = [path] if args.no_rerun else [path, rerun_path_for(path)]
+        for target in targets:  # check everything before anything is created or truncated
+            if target.is_dir():
+                print(f"gaps train: error: {target} is a directory", file=sys.stderr)
+                return 2
+            if target.exists() and not args.force:
+                print(f"gaps train: error: {target} exists; refusing to overwrite it (use --force)", file=sys.stderr)
+                return 2
+        sinks = []
+        try:
+            sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
+                                      compression=args.compression, command_line=command_line))
+            if not args.no_rerun:
+                rrd_path = rerun_path_for(path)
+                sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line))
+        except (RecordingExists, OSError) as e:
+            for sink in sinks:
+                sink.close()
+                sink.path.unlink(missing_ok=True)  # created just now by this run: nothing lost
+            message = str(e) if isinstance(e, RecordingExists) else f"cannot write {e.filename or path}: {e.strerror}"
+            print(f"gaps train: error: {message}", file=sys.stderr)
+            return 2
+        recorder = Tee(*sinks, printer)
+        also = f" (view: {rrd_path})" if rrd_path else ""
+        print(f"gaps train: recording to {path}{also}", file=sys.stderr)
+    t0 = time.monotonic()
+    stop = StopRequest()
+    try:
+        with stop:
+            result = train(config, Tee(recorder, stop))
+    except TrainingDiverged as e:
+        print(f"gaps train: diverged: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        it = printer.last_iteration.iteration + 1 if printer.last_iteration else 0
+        saved = f"; the recording is complete up to there: {path}" if path else ""
+        print(f"\ngaps train: interrupted after {it} complete iterations{saved}", file=sys.stderr)
+        return 130
+    finally:
+        recorder.close()
+    try:
+        print(_summary(result, printer, time.monotonic() - t0))
+    except KeyboardInterrupt:
+        print("\ngaps train: interrupted during the final evaluation; the recording is complete", file=sys.stderr)
+        return 130
+    if path is not None:
+        print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    if rrd_path is not None:
+        print(f"  rerun view: {rrd_path} ({rrd_path.stat().st_size / 1e6:.2f} MB); open it with: gaps view {rrd_path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    np.seterr(all="ignore")  # non-finite values are detected and reported by train()
+    try:
+        if args.command == "train":
+            return _train(args)
+        if args.command == "envs":
+            return _envs()
+        if args.command == "view":
+            return view(args.run, web=args.web, web_port=args.port)
+        if args.command == "replay":
+            return run_command(args)
+    except BrokenPipeError:  # e.g. `gaps replay policy ... | head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except KeyboardInterrupt:  # outside training (start-up, replay): nothing to finish
+        print(f"\ngaps {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 2  # unreachable: argparse rejects unknown commands
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

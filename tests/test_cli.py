@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from gaps import Config
-from gaps.cli import main
+from replay.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -24,7 +24,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120, env=env)
+    return subprocess.run([sys.executable, "-m", "replay.cli", *args], capture_output=True, text=True, timeout=120, env=env)
 
 
 def test_help_explains_every_setting(capsys):

@@ -11,15 +11,34 @@ from recorders.schema import MESSAGES, TOPICS
 REPO = Path(__file__).resolve().parent.parent
 
 
-def test_algorithm_modules_never_import_recorders_or_replay():
-    for path in sorted((REPO / "gaps").glob("*.py")):
-        if path.name == "cli.py":  # the composition root wires recorders to the algorithm
-            continue
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
-            for name in names:
-                assert not re.match(r"(recorders|replay)(\.|$)", name), f"{path.name} imports {name}"
+LAYERS = {"gaps": 0, "recorders": 1, "replay": 2}  # each package may import only the ones below it
+
+
+def _imports(path: Path):
+    """(node, imported module name, at module level?) for every import of `path`."""
+    tree = ast.parse(path.read_text())
+    top = set(map(id, tree.body))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield node, a.name, id(node) in top
+        elif isinstance(node, ast.ImportFrom):
+            name = node.module or ""
+            if node.level:  # relative: inside the same package
+                name = path.parent.name + "." + name
+            yield node, name, id(node) in top
+
+
+def test_imports_point_one_way_and_sit_at_module_level():
+    """gaps <- recorders <- replay, and no import of our own packages hides in a function body."""
+    for package, layer in LAYERS.items():
+        for path in sorted((REPO / package).glob("*.py")):
+            for node, name, at_top in _imports(path):
+                root = name.split(".")[0]
+                if root not in LAYERS:
+                    continue
+                assert LAYERS[root] <= layer, f"{package}/{path.name} imports {name}"
+                assert at_top, f"{package}/{path.name}:{node.lineno} imports {name} inside a function"
 
 
 def test_format_document_covers_every_topic_and_field():

@@ -21,7 +21,7 @@ from recorders.mcap_recorder import McapRecorder, RecordingExists
 from recorders.schema import CLASSES, TOPICS, WALL_CLOCK_TOPIC, FormatError, decode_array, encode_array
 
 REPO = Path(__file__).resolve().parent.parent
-GAPS_CLI = [sys.executable, "-m", "gaps.cli"]
+GAPS_CLI = [sys.executable, "-m", "replay.cli"]
 
 
 def record_run(path, config: Config, **recorder_options):

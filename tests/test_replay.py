@@ -20,7 +20,7 @@ from gaps.policies import GaussianMean, PiecewisePolicy
 from recorders.mcap_reader import RecordingError
 from recorders.mcap_recorder import McapRecorder
 from recorders.schema import CLASSES, encode_array
-from replay.cli import info_dict
+from replay.commands import info_dict
 from replay.diff import diff
 from replay.recheck import recheck
 from replay.run import open_run
@@ -239,7 +239,7 @@ def test_sample_recording_rechecks_cleanly():
 
 def gaps_cli(*args, cwd=None):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "gaps.cli", *args], capture_output=True, text=True, timeout=120,
+    return subprocess.run([sys.executable, "-m", "replay.cli", *args], capture_output=True, text=True, timeout=120,
                           cwd=cwd, env=env)
 
 

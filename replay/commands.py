@@ -1,0 +1,213 @@
+"""`gaps replay ...`: the handlers behind the subcommands (argument parsing lives in replay.cli)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import numpy as np
+
+from gaps.envs import make_env
+from gaps.evaluate import evaluate
+from recorders.mcap_reader import RecordingError
+from recorders.rerun_view import to_rerun
+
+from .diff import diff
+from .recheck import recheck
+from .run import open_run
+from .whatif import plot_whatif, whatif
+
+
+MAX_CANDIDATES = 1_000_000
+
+
+def _finite_or_none(x: float):
+    return x if math.isfinite(x) else None
+
+
+def policy_json(run, iteration: int) -> dict:
+    """The documented JSON of a policy; infinite region bounds are null (unbounded)."""
+    policy = run.policy_at(iteration=iteration)
+    if run.started.policy_kind == "linear":
+        return {"iteration": iteration, "sigma": run.config.sigma, "K": policy.K.tolist()}
+    low, high = policy.partition.boxes()
+    sigma = run.config.sigma if run.started.base_family == "gaussian" else None
+    return {
+        "iteration": iteration,
+        "sigma": sigma,
+        "regions": [
+            {"low": [_finite_or_none(float(v)) for v in lo], "high": [_finite_or_none(float(v)) for v in hi],
+             "theta": [float(v) for v in th]}
+            for lo, hi, th in zip(low, high, policy.theta)
+        ],
+    }
+
+
+def info_dict(run) -> dict:
+    c = run.config
+    return {
+        "path": str(run.path), "env": c.env, "algo": c.algo, "seed": c.seed, "iterations": run.n_iterations,
+        "iterations_configured": c.iterations, "epochs": len(run.epochs), "expansions_at": run.expansions,
+        "final_J": _finite_or_none(run.final_J),
+        "parameters": int(run.params_at(run.n_iterations).size) if run.n_iterations else int(run.started.initial_params.size),
+        "complete": run.complete, "cut_short": not run.complete, "problem": run.problem,
+        "finished": run.finished.reason if run.finished else None,
+        "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
+        "git_commit": run.metadata.get("gaps.run", {}).get("git_commit", ""),
+    }
+
+
+def _no_nan(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_no_nan(v) for v in obj]
+    return obj
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(_no_nan(obj), indent=2, allow_nan=False))  # NaN/inf become null
+
+
+def cmd_info(args) -> int:
+    with open_run(args.run) as run:
+        d = info_dict(run)
+    if args.json:
+        _print_json(d)
+        return 0
+    print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
+    print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
+          f"expansions at iterations: {d['expansions_at']}")
+    print(f"  final J: {d['final_J']}   parameters: {d['parameters']}")
+    state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
+    print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
+    return 0
+
+
+def _resolve(run, args) -> int:
+    return run.resolve(iteration=args.iteration, epoch=args.epoch)
+
+
+def cmd_policy(args) -> int:
+    with open_run(args.run) as run:
+        d = policy_json(run, _resolve(run, args))
+    if args.json:
+        _print_json(d)
+        return 0
+    print(f"policy at iteration {d['iteration']}, sigma {d['sigma']}")
+    if "K" in d:
+        print(f"  K = {np.array(d['K'])}")
+    for m, r in enumerate(d["regions"] if "regions" in d else []):
+        box = ", ".join(f"({'-inf' if lo is None else f'{lo:.4g}'}, {'inf' if hi is None else f'{hi:.4g}'}]"
+                        for lo, hi in zip(r["low"], r["high"]))
+        print(f"  region {m:3d}: {box}   theta {np.round(r['theta'], 5).tolist()}")
+    return 0
+
+
+def cmd_recheck(args) -> int:
+    with open_run(args.run) as run:
+        report = recheck(run)
+    if args.json:
+        _print_json(report.as_dict())
+    else:
+        verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
+        print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
+              f"{report.expansions} expansions: {verdict}")
+        print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+        if report.note:
+            print(f"  note: {report.note}")
+        for d in report.differences[:50]:
+            print(f"  iteration {d.iteration}: {d.what}: {d.detail}")
+        if len(report.differences) > 50:
+            print(f"  ... and {len(report.differences) - 50} more (use --json)")
+    return 0 if report.ok else 1
+
+
+def cmd_whatif(args) -> int:
+    for name, value in (("candidates", args.candidates), ("grid", args.grid)):
+        if value is not None and not 1 <= value <= MAX_CANDIDATES:
+            raise ValueError(f"--{name} must be in 1..{MAX_CANDIDATES}; got {value}")
+    with open_run(args.run) as run:
+        w = whatif(run, args.search, alpha=args.alpha, candidates=args.candidates, all_states=args.all_states,
+                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
+    if args.plot:
+        plot_whatif(w, args.plot)
+    d = w.as_dict()
+    if args.json:
+        _print_json(d)
+        return 0
+    print(f"search {d['search']} (iteration {d['iteration']}, region {d['region']}, axis {d['axis']}), "
+          f"alpha {d['alpha']}, {d['candidate_set']}")
+    print(f"  {'':10s} {'candidates':>10s} {'valid':>6s} {'split at':>12s} {'||g_l||+||g_r||':>16s}")
+    for name in ("recorded", "what_if"):
+        s = d[name]
+        at = "none" if s["chosen_threshold"] is None else f"{s['chosen_threshold']:.6g}"
+        stat = "" if s["selection_statistic"] is None else f"{s['selection_statistic']:.6g}"
+        print(f"  {name:10s} {s['candidates']:10d} {s['valid']:6d} {at:>12s} {stat:>16s}")
+    if d["same_candidates"]:
+        print(f"  candidates whose validity flips: {d['flipped_candidates'] or 'none'}")
+    print(f"  decision flips: {'yes' if d['decision_flips'] else 'no'}; "
+          f"threshold moves: {'yes' if d['threshold_moves'] else 'no'}")
+    if args.plot:
+        print(f"  plot: {args.plot}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    if not 2 <= args.episodes <= 10_000_000:
+        raise ValueError(f"--episodes must be in 2..10000000; got {args.episodes}")
+    with open_run(args.run) as run:
+        k = _resolve(run, args)
+        policy = run.policy_at(iteration=k)
+        c = run.config
+    ev = evaluate(make_env(c.env, threads=c.threads), policy, args.episodes, c.horizon, c.gamma, args.seed)
+    low, high = ev.ci95
+    d = {"iteration": k, "episodes": ev.episodes, "seed": args.seed, "J": ev.J, "ci95": [low, high]}
+    if args.json:
+        _print_json(d)
+    else:
+        print(f"iteration {k}: J = {ev.J:.6g}  95% CI [{low:.6g}, {high:.6g}]  ({ev.episodes} episodes, seed {args.seed})")
+    return 0
+
+
+def cmd_diff(args) -> int:
+    result = diff(args.a, args.b)
+    if args.json:
+        _print_json(result.as_dict())
+    elif result.identical:
+        print("identical (every message but the wall clock)")
+    else:
+        where = "the run's start" if result.iteration is not None and result.iteration < 0 else f"iteration {result.iteration}"
+        print(f"different: first at {where}, topic {result.topic}: {result.detail}")
+        for key, (x, y) in (result.config_differences or {}).items():
+            print(f"  setting {key}: {x!r} vs {y!r}")
+    return 0 if result.identical else 1
+
+
+def cmd_to_rerun(args) -> int:
+    out = to_rerun(args.run, out=args.out, force=args.force)
+    print(f"wrote {out}")
+    return 0
+
+
+COMMANDS = {
+    "to-rerun": cmd_to_rerun,
+    "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
+    "evaluate": cmd_evaluate, "diff": cmd_diff,
+}
+
+
+def run_command(args) -> int:
+    """Run a replay subcommand; readable one-line errors with exit code 2."""
+    try:
+        return COMMANDS[args.replay_command](args)
+    except (RecordingError, FileExistsError) as e:
+        print(f"gaps replay: error: {e}", file=sys.stderr)
+    except OSError as e:
+        print(f"gaps replay: error: {e.filename or ''}: {e.strerror}", file=sys.stderr)
+    except (IndexError, ValueError) as e:
+        print(f"gaps replay: error: {e}", file=sys.stderr)
+    return 2
