@@ -46,7 +46,7 @@ SAMPLE = sample-lqr1d-gaps
 
 # The committed sample: a short lqr1d GAPS run with two expansions (tests read it).
 sample: $(STAMP)
-	$(VENV)/bin/gaps train --env lqr1d --algo gaps --iterations 30 --seed 0 --quiet --force --out recordings/$(SAMPLE)
+	$(VENV)/bin/gaps train --env lqr1d --algo gaps --iterations 30 --seed 0 --quiet --force --no-rerun --out recordings/$(SAMPLE)
 
 run: $(STAMP)
 	$(VENV)/bin/gaps train --env lqr1d --algo gaps

@@ -69,6 +69,9 @@ class Config:
                                         "threshold x its noise variance (see gaps.convergence)")
     max_epoch_iterations: int | None = _opt(None, "attempt an expansion after this many iterations of an "
                                             "epoch even if not converged (default: never)")
+    eval_episodes: int | None = _opt(None, "fresh episodes of the final policy's evaluation at the end of the run "
+                                     "(recorded on /run/evaluation; 0: none); default: the preset (10000 for LQR "
+                                     "and Minigolf, 200 for the MuJoCo tasks)")
     seed: int = _opt(0, "seed of the run's numpy SeedSequence")
     threads: int = _opt(0, "simulation threads of the MuJoCo tasks (swimmer, halfcheetah, ant); 0 means all "
                         "cores. Results do not depend on it: the batched engine is bit-identical at any "
@@ -89,6 +92,7 @@ class Config:
             gamma=preset.gamma if self.gamma is None else self.gamma,
             optimizer=optimizer if self.optimizer is None else self.optimizer,
             step_size=step if self.step_size is None else self.step_size,
+            eval_episodes=preset.eval_episodes if self.eval_episodes is None else self.eval_episodes,
         )
 
     def validate(self) -> None:
@@ -122,6 +126,8 @@ class Config:
             (self.convergence_threshold > 0, f"convergence_threshold must be > 0; got {self.convergence_threshold}"),
             (self.max_epoch_iterations is None or self.max_epoch_iterations >= 1,
              f"max_epoch_iterations must be >= 1; got {self.max_epoch_iterations}"),
+            (self.eval_episodes is None or self.eval_episodes >= 0,
+             f"eval_episodes must be >= 0 (0: no final evaluation); got {self.eval_episodes}"),
             (self.seed >= 0, f"seed must be >= 0; got {self.seed}"),
             (self.threads >= 0, f"threads must be >= 0 (0: all cores); got {self.threads}"),
             (not (env.discrete_actions and self.algo == "gpomdp"),

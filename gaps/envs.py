@@ -178,6 +178,7 @@ class EnvPreset:
     gpomdp_step: float  # appendix C table 3a (GPOMDP always uses Adam there)
     gaps_step: float  # table 3b
     gaps_optimizer: str
+    eval_episodes: int = 10_000  # fresh episodes of the final evaluation (/run/evaluation)
 
 
 _LQR_PRESET = EnvPreset(iterations=1000, horizon=10, gamma=0.9, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant")
@@ -187,9 +188,9 @@ _TWO_STATE_PRESET = EnvPreset(iterations=200, horizon=1, gamma=1.0, gpomdp_step=
 # public scripts (../shared/REFERENCE.md).
 _PRESETS = {
     "minigolf": EnvPreset(iterations=1000, horizon=200, gamma=0.995, gpomdp_step=0.1, gaps_step=0.01, gaps_optimizer="constant"),
-    "swimmer": EnvPreset(iterations=1000, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant"),
-    "halfcheetah": EnvPreset(iterations=1000, horizon=100, gamma=0.995, gpomdp_step=0.01, gaps_step=1.0, gaps_optimizer="adam"),
-    "ant": EnvPreset(iterations=1500, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.0001, gaps_optimizer="constant"),
+    "swimmer": EnvPreset(iterations=1000, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.001, gaps_optimizer="constant", eval_episodes=200),
+    "halfcheetah": EnvPreset(iterations=1000, horizon=100, gamma=0.995, gpomdp_step=0.01, gaps_step=1.0, gaps_optimizer="adam", eval_episodes=200),
+    "ant": EnvPreset(iterations=1500, horizon=200, gamma=0.995, gpomdp_step=0.01, gaps_step=0.0001, gaps_optimizer="constant", eval_episodes=200),
 }
 MUJOCO_ENVS = ("swimmer", "halfcheetah", "ant")  # gymnasium's Swimmer-v4, HalfCheetah-v4, Ant-v4
 
@@ -241,6 +242,6 @@ def preset_table() -> str:
     named = {"lqr<k>d": _LQR_PRESET, "two-state": _TWO_STATE_PRESET, **_PRESETS}
     return "; ".join(
         f"{name}: {p.iterations} iterations, H={p.horizon}, gamma={p.gamma}, gpomdp adam {p.gpomdp_step:g}, "
-        f"gaps {p.gaps_optimizer} {p.gaps_step:g}"
+        f"gaps {p.gaps_optimizer} {p.gaps_step:g}, {p.eval_episodes} evaluation episodes"
         for name, p in named.items()
     )

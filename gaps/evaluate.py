@@ -22,9 +22,18 @@ class Evaluation:
         return self.J - half, self.J + half
 
 
-def evaluate(env: BatchEnv, policy, episodes: int, horizon: int, gamma: float, seed: int, chunk: int = 100_000) -> Evaluation:
-    """Roll out `episodes` fresh episodes (seeded, in chunks to bound memory)."""
-    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
+def evaluate(
+    env: BatchEnv,
+    policy,
+    episodes: int,
+    horizon: int,
+    gamma: float,
+    seed: int,
+    spawn_key: tuple[int, ...] = (),
+    chunk: int = 100_000,
+) -> Evaluation:
+    """Roll out `episodes` fresh episodes from SeedSequence(seed, spawn_key) (in chunks to bound memory)."""
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=spawn_key)))
     returns = np.concatenate(
         [rollout(env, policy, min(chunk, episodes - i), horizon, rng).returns(gamma) for i in range(0, episodes, chunk)]
     )

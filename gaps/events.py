@@ -4,6 +4,7 @@
 
     RunStarted
     for every iteration k:  [SplitSearched ...] [SplitApplied]  IterationDone(k)
+    [RunEvaluated]          (when the run completed its iterations and eval_episodes > 0)
     RunFinished
 
 IterationDone closes an iteration: a record that ends after IterationDone(k) holds every
@@ -104,6 +105,19 @@ class SplitApplied:
 
 
 @dataclass(frozen=True)
+class RunEvaluated:
+    """The final policy on fresh episodes from its own seed stream (`gaps.train.evaluation_key`)."""
+
+    iterations: int  # the policy after this many completed iterations
+    episodes: int
+    seed_spawn_key: tuple[int, ...]  # SeedSequence(config.seed, spawn_key=...) drew the episodes
+    J: float  # mean discounted return
+    J_stderr: float
+    ci95_low: float  # J -+ 1.96 stderr
+    ci95_high: float
+
+
+@dataclass(frozen=True)
 class RunFinished:
     reason: str  # "iterations", "diverged", "interrupted" or "error"
     iterations: int  # completed iterations
@@ -115,7 +129,7 @@ class RunFinished:
     message: str = ""
 
 
-Event = Union[RunStarted, IterationDone, SplitSearched, SplitApplied, RunFinished]
+Event = Union[RunStarted, IterationDone, SplitSearched, SplitApplied, RunEvaluated, RunFinished]
 
 
 class Recorder(Protocol):

@@ -16,21 +16,27 @@ expansions. Each iteration:
    line 10), and the run goes on optimizing the final space; `expansion_retries` > 0
    tolerates that many failed attempts, each retried after a fresh convergence window;
 4. one optimizer step; events go to the recorder.
+
+After the last iteration the final policy is evaluated on fresh episodes of its own seed
+stream (`RunEvaluated`). The loop's whole state is one `TrainState`, so a run can be
+continued exactly from a state rebuilt from its record (`replay.resume`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .config import Config
 from .convergence import ConvergenceTest
 from .envs import make_env
+from .evaluate import evaluate
 from .events import (
     IterationDone,
     NullRecorder,
     Recorder,
+    RunEvaluated,
     RunFinished,
     RunStarted,
     SplitApplied,
@@ -38,13 +44,13 @@ from .events import (
     SplitTestSettings,
 )
 from .gpomdp import estimate_gradient
-from .optim import make_optimizer, scheduled_step
+from .optim import Adam, ConstantStep, make_optimizer, scheduled_step
 from .partition import Partition
 from .policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
 from .rollout import rollout
 from .split_search import evaluate_candidates, region_steps, region_variances, sample_candidates
 
-ROLLOUT_STREAM, SEARCH_STREAM = 0, 1
+ROLLOUT_STREAM, SEARCH_STREAM, EVALUATION_STREAM = 0, 1, 2
 
 
 class TrainingDiverged(RuntimeError):
@@ -60,11 +66,39 @@ class TrainResult:
     split_iterations: list[int]
     reason: str
     expansion_stopped: str
+    evaluation: RunEvaluated | None = None  # the final policy on fresh episodes (None: not evaluated)
+
+
+@dataclass
+class TrainState:
+    """Everything the loop carries from one iteration to the next.
+
+    At the start of iteration `iteration` this is the whole state of a run: `train(config,
+    recorder, start=state)` continues exactly where the run that produced it stood
+    (`replay.resume` rebuilds it from a record).
+    """
+
+    iteration: int  # the next iteration to run
+    policy: LinearGaussian | PiecewisePolicy
+    optimizer: ConstantStep | Adam
+    convergence: ConvergenceTest
+    epoch: int = 0
+    since: int = 0  # first iteration of the current convergence window
+    failures: int = 0  # expansion attempts that found no valid split
+    expanding: bool = False
+    expansion_stopped: str = ""  # "", "no valid split" or "max splits"
+    split_iterations: list[int] = field(default_factory=list)
+    returns_history: list[float] = field(default_factory=list)  # batch mean J of every completed iteration
 
 
 def iteration_rng(seed: int, iteration: int, stream: int) -> np.random.Generator:
     """The generator of one iteration's rollouts (stream 0) or split searches (stream 1)."""
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(iteration, stream))))
+
+
+def evaluation_key(iterations: int) -> tuple[int, int]:
+    """Spawn key of the final evaluation after `iterations` completed iterations."""
+    return (iterations, EVALUATION_STREAM)
 
 
 def initial_policy(config: Config, env) -> LinearGaussian | PiecewisePolicy:
@@ -75,6 +109,30 @@ def initial_policy(config: Config, env) -> LinearGaussian | PiecewisePolicy:
     return PiecewisePolicy(Partition.whole_space(env.state_dim), np.zeros((1, base.n_params)), base)
 
 
+def new_optimizer(config: Config, n_params: int) -> ConstantStep | Adam:
+    c = config
+    return make_optimizer(c.optimizer, c.step_size, n_params, c.adam_beta1, c.adam_beta2, c.adam_eps)
+
+
+def new_convergence_test(config: Config) -> ConvergenceTest:
+    return ConvergenceTest(config.convergence_window, config.convergence_threshold)
+
+
+def initial_state(config: Config, env) -> TrainState:
+    policy = initial_policy(config, env)
+    return TrainState(
+        iteration=0,
+        policy=policy,
+        optimizer=new_optimizer(config, policy.n_params),
+        convergence=new_convergence_test(config),
+        expanding=config.algo == "gaps" and (config.max_splits is None or config.max_splits > 0),
+    )
+
+
+def split_test_settings(config: Config) -> SplitTestSettings:
+    return SplitTestSettings(config.alpha, config.candidates, config.min_angles)
+
+
 def axis_order(config: Config, epoch: int, state_dim: int, rng: np.random.Generator) -> list[int]:
     """Round-robin: epoch e tries axis e mod dS first, then the others; or a random order."""
     if config.axis_order == "shuffle":
@@ -82,44 +140,45 @@ def axis_order(config: Config, epoch: int, state_dim: int, rng: np.random.Genera
     return [(epoch + j) % state_dim for j in range(state_dim)]
 
 
-def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
-    """Train with `config`; events go to `recorder`. Raises ConfigError, TrainingDiverged."""
+def train(config: Config, recorder: Recorder | None = None, start: TrainState | None = None) -> TrainResult:
+    """Train with `config`; events go to `recorder`. Raises ConfigError, TrainingDiverged.
+
+    With `start` (a state at the beginning of iteration `start.iteration`, e.g. rebuilt from a
+    record), training continues from there and RunStarted is not emitted again: the recorder
+    already holds the run's beginning.
+    """
     config = config.resolved()
     recorder = recorder or NullRecorder()
     env = make_env(config.env, threads=config.threads)
-    policy = initial_policy(config, env)
-    p = policy.params_per_region
-    optimizer = make_optimizer(
-        config.optimizer, config.step_size, policy.n_params, config.adam_beta1, config.adam_beta2, config.adam_eps
-    )
-    settings = SplitTestSettings(config.alpha, config.candidates, config.min_angles)
-    convergence = ConvergenceTest(config.convergence_window, config.convergence_threshold)
-    recorder.record(
-        RunStarted(
-            config=config,
-            env_name=env.name,
-            state_dim=env.state_dim,
-            action_dim=env.action_dim,
-            discrete_actions=env.discrete_actions,
-            policy_kind=policy.kind,
-            base_family=policy.base.kind if isinstance(policy, PiecewisePolicy) else "linear",
-            params_per_region=p,
-            initial_params=policy.params.copy(),
-            partition=getattr(policy, "partition", None),
-            split_test=settings,
+    settings = split_test_settings(config)
+    if start is None:
+        state = initial_state(config, env)
+        policy = state.policy
+        recorder.record(
+            RunStarted(
+                config=config,
+                env_name=env.name,
+                state_dim=env.state_dim,
+                action_dim=env.action_dim,
+                discrete_actions=env.discrete_actions,
+                policy_kind=policy.kind,
+                base_family=policy.base.kind if isinstance(policy, PiecewisePolicy) else "linear",
+                params_per_region=policy.params_per_region,
+                initial_params=policy.params.copy(),
+                partition=getattr(policy, "partition", None),
+                split_test=settings,
+            )
         )
-    )
-
-    returns_history: list[float] = []
-    split_iterations: list[int] = []
-    epoch, since = 0, 0  # since: first iteration of the current convergence window
-    failures = 0  # expansion attempts that found no valid split
-    expanding = config.algo == "gaps" and (config.max_splits is None or config.max_splits > 0)
-    expansion_stopped = ""
+    else:
+        state = start
+    p = state.policy.params_per_region
+    s = state  # the loop below reads and updates the state in place
     reason, message = "iterations", ""
-    k = 0
+    k = s.iteration
+    evaluation = None
     try:
-        for k in range(config.iterations):
+        for k in range(s.iteration, config.iterations):
+            policy = s.policy
             batch = rollout(env, policy, config.batch, config.horizon, iteration_rng(config.seed, k, ROLLOUT_STREAM))
             scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
             grad = estimate_gradient(scores, batch.rewards, batch.alive, config.gamma, config.estimator, config.baseline)
@@ -129,31 +188,31 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
                 reason = "diverged"
                 message = f"iteration {k}: non-finite {'return' if not np.isfinite(J) else 'gradient'}; stopping"
                 raise TrainingDiverged(message)
-            stat = convergence.update(grad.mean, grad.per_trajectory)
+            stat = s.convergence.update(grad.mean, grad.per_trajectory)
 
             params_before = policy.params.copy()
-            n_regions_before, acting_epoch = policy.n_regions, epoch
+            n_regions_before, acting_epoch = policy.n_regions, s.epoch
             grad_applied = grad.mean
-            due = convergence.converged() or (
-                config.max_epoch_iterations is not None and k - since + 1 >= config.max_epoch_iterations
+            due = s.convergence.converged() or (
+                config.max_epoch_iterations is not None and k - s.since + 1 >= config.max_epoch_iterations
             )
-            if expanding and due:
-                split = expand(policy, batch, grad, config, settings, epoch, k, p, recorder)
+            if s.expanding and due:
+                split = expand(policy, batch, grad, config, settings, s.epoch, k, p, recorder)
                 if split is None:
-                    failures, since = failures + 1, k + 1
-                    convergence.reset()
-                    if failures > config.expansion_retries:
-                        expanding, expansion_stopped = False, "no valid split"
+                    s.failures, s.since = s.failures + 1, k + 1
+                    s.convergence.reset()
+                    if s.failures > config.expansion_retries:
+                        s.expanding, s.expansion_stopped = False, "no valid split"
                 else:
                     result, grad_applied, policy = split
-                    optimizer.grow(np.arange(result.region * p, (result.region + 1) * p))
-                    epoch, since = epoch + 1, k + 1
-                    split_iterations.append(k)
-                    convergence.reset()
+                    s.optimizer.grow(np.arange(result.region * p, (result.region + 1) * p))
+                    s.epoch, s.since = s.epoch + 1, k + 1
+                    s.split_iterations.append(k)
+                    s.convergence.reset()
                     recorder.record(
                         SplitApplied(
                             iteration=k,
-                            new_epoch=epoch,
+                            new_epoch=s.epoch,
                             region=result.region,
                             new_region=policy.partition.n_regions - 1,
                             axis=result.axis,
@@ -164,13 +223,14 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
                             grad_right=result.grad_right,
                         )
                     )
-                    if config.max_splits is not None and len(split_iterations) >= config.max_splits:
-                        expanding, expansion_stopped = False, "max splits"
+                    if config.max_splits is not None and len(s.split_iterations) >= config.max_splits:
+                        s.expanding, s.expansion_stopped = False, "max splits"
 
-            optimizer.step_size = scheduled_step(config.step_size, config.step_schedule, k)
-            params_after = optimizer.step(policy.params, grad_applied)
-            policy = policy.with_params(params_after)
-            returns_history.append(J)
+            s.optimizer.step_size = scheduled_step(config.step_size, config.step_schedule, k)
+            params_after = s.optimizer.step(policy.params, grad_applied)
+            s.policy = policy.with_params(params_after)
+            s.returns_history.append(J)
+            s.iteration = k + 1
             recorder.record(
                 IterationDone(
                     iteration=k,
@@ -183,16 +243,19 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
                     params_before=params_before,
                     grad_applied=grad_applied,
                     params_after=params_after.copy(),
-                    optimizer_state=optimizer.state(),
+                    optimizer_state=s.optimizer.state(),
                     J=J,
                     J_stderr=float(returns.std(ddof=1) / np.sqrt(len(returns))),
                     grad_norm=float(np.linalg.norm(grad.mean)),
                     convergence_statistic=stat,
                     n_regions_before=n_regions_before,
-                    n_regions_after=policy.n_regions,
-                    step_size=optimizer.step_size,
+                    n_regions_after=s.policy.n_regions,
+                    step_size=s.optimizer.step_size,
                 )
             )
+        if config.eval_episodes > 0:
+            evaluation = evaluate_final(config, env, s.policy, s.iteration)
+            recorder.record(evaluation)
     except TrainingDiverged:
         raise
     except KeyboardInterrupt:
@@ -205,18 +268,27 @@ def train(config: Config, recorder: Recorder | None = None) -> TrainResult:
         recorder.record(
             RunFinished(
                 reason=reason,
-                iterations=len(returns_history),
-                n_splits=len(split_iterations),
-                expansion_stopped=expansion_stopped,
-                final_params=policy.params.copy(),
-                partition=getattr(policy, "partition", None),
-                final_J=returns_history[-1] if returns_history else float("nan"),
+                iterations=len(s.returns_history),
+                n_splits=len(s.split_iterations),
+                expansion_stopped=s.expansion_stopped,
+                final_params=s.policy.params.copy(),
+                partition=getattr(s.policy, "partition", None),
+                final_J=s.returns_history[-1] if s.returns_history else float("nan"),
                 message=message,
             )
         )
     return TrainResult(
-        config, policy, np.array(returns_history), len(split_iterations), split_iterations, reason, expansion_stopped
+        config, s.policy, np.array(s.returns_history), len(s.split_iterations), list(s.split_iterations), reason,
+        s.expansion_stopped, evaluation,
     )
+
+
+def evaluate_final(config: Config, env, policy, iterations: int) -> RunEvaluated:
+    """The final policy on config.eval_episodes fresh episodes of its own seed stream."""
+    key = evaluation_key(iterations)
+    ev = evaluate(env, policy, config.eval_episodes, config.horizon, config.gamma, config.seed, key)
+    low, high = ev.ci95
+    return RunEvaluated(iterations, ev.episodes, key, ev.J, ev.stderr, low, high)
 
 
 def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch: int, k: int, p: int, recorder):

@@ -9,7 +9,15 @@ import numpy as np
 
 from gaps.config import Config, ConfigError
 from gaps.envs import make_env
-from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched, SplitTestSettings
+from gaps.events import (
+    IterationDone,
+    RunEvaluated,
+    RunFinished,
+    RunStarted,
+    SplitApplied,
+    SplitSearched,
+    SplitTestSettings,
+)
 from gaps.partition import Partition
 from gaps.rollout import Batch
 from gaps.split_search import SplitSearchResult
@@ -220,6 +228,21 @@ def encode_partition_snapshot(first_iteration: int, epoch: int, partition: Parti
     if partition is not None:
         msg.partition.CopyFrom(encode_partition(partition))
     return msg
+
+
+def encode_run_evaluation(e: RunEvaluated, seed: int):
+    return CLASSES["RunEvaluation"](
+        iterations=e.iterations, episodes=e.episodes, seed=seed, seed_spawn_key=list(e.seed_spawn_key), J=e.J,
+        J_stderr=e.J_stderr, ci95_low=e.ci95_low, ci95_high=e.ci95_high,
+    )
+
+
+def decode_run_evaluation(msg) -> RunEvaluated:
+    return RunEvaluated(
+        iterations=int(msg.iterations), episodes=int(msg.episodes),
+        seed_spawn_key=tuple(int(x) for x in msg.seed_spawn_key), J=msg.J, J_stderr=msg.J_stderr,
+        ci95_low=msg.ci95_low, ci95_high=msg.ci95_high,
+    )
 
 
 def encode_run_finished(e: RunFinished):

@@ -249,6 +249,8 @@ def _dispatch(rec: Recording, topic: str, msg, parts, started):
         rec.events.append(codec.decode_split_search(msg, started.split_test))
     elif topic == "/split/applied":
         rec.events.append(codec.decode_split_applied(msg))
+    elif topic == "/run/evaluation":
+        rec.events.append(codec.decode_run_evaluation(msg))
     elif topic == "/run/finished":
         rec.events.append(codec.decode_run_finished(msg))
     elif topic == "/run/wall_clock":

@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 import gaps
-from gaps.events import Event, IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
+from gaps.events import Event, IterationDone, RunEvaluated, RunFinished, RunStarted, SplitApplied, SplitSearched
 
 from . import codec
 from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time
@@ -132,6 +132,8 @@ class McapRecorder:
             self._write("/split/applied", codec.encode_split_applied(event), event.iteration)
         elif isinstance(event, IterationDone):
             self._iteration_done(event)
+        elif isinstance(event, RunEvaluated):
+            self._write("/run/evaluation", codec.encode_run_evaluation(event, self._seed), event.iterations)
         elif isinstance(event, RunFinished):
             at = event.iterations
             self._write("/run/finished", codec.encode_run_finished(event), at)
@@ -139,6 +141,7 @@ class McapRecorder:
             self._writer.flush()
 
     def _run_started(self, e: RunStarted) -> None:
+        self._seed = e.config.seed
         started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION)
         run = {
             "format_version": str(FORMAT_VERSION),

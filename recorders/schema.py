@@ -93,6 +93,10 @@ MESSAGES: dict[str, list[tuple[str, str]]] = {
         ("expansion_stopped", "string"), ("final_J", "double"), ("message", "string"),
         ("final_params", "Array"), ("partition", "Partition"),
     ],
+    "RunEvaluation": [
+        ("iterations", "uint64"), ("episodes", "uint64"), ("seed", "uint64"), ("seed_spawn_key", "repeated uint64"),
+        ("J", "double"), ("J_stderr", "double"), ("ci95_low", "double"), ("ci95_high", "double"),
+    ],
     "WallClock": [
         ("event", "string"), ("iteration", "int64"), ("unix_time_ns", "uint64"), ("elapsed_s", "double"),
     ],
@@ -108,6 +112,7 @@ TOPICS: dict[str, str] = {
     "/iteration/batch": "IterationBatch",
     "/iteration/gradient": "IterationGradient",
     "/iteration/update": "IterationUpdate",
+    "/run/evaluation": "RunEvaluation",
     "/run/finished": "RunFinished",
     "/run/wall_clock": "WallClock",
 }

@@ -9,10 +9,11 @@ See docs/replay.md.
 """
 
 from .diff import diff
+from .evaluation import PolicyEvaluation, evaluate
 from .recheck import recheck
 from .run import Epoch, Run, open_run, rebuild_policy
 from .whatif import plot_whatif, whatif
 
 open = open_run  # noqa: A001 - `replay.open(path)` reads as intended
 
-__all__ = ["Epoch", "Run", "diff", "open", "open_run", "plot_whatif", "rebuild_policy", "recheck", "whatif"]
+__all__ = ["Epoch", "PolicyEvaluation", "Run", "diff", "evaluate", "open", "open_run", "plot_whatif", "rebuild_policy", "recheck", "whatif"]

@@ -21,7 +21,6 @@ import numpy as np
 
 from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
-from gaps.evaluate import evaluate
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import best_linear_policy, expected_return
 from gaps.train import TrainingDiverged, train
@@ -41,7 +40,6 @@ samples, Lemma 3.1) point in significantly opposite directions, and repeats.
 """
 
 
-EVALUATION_STEPS = 100_000  # budget of the final evaluation: 10000 LQR episodes, 500 of Ant
 
 
 class _Parser(argparse.ArgumentParser):
@@ -124,10 +122,11 @@ def _add_replay_parser(sub) -> None:
         p.add_argument("--json", action="store_true", help="machine-readable output")
         return p
 
-    def which(p):
-        g = p.add_mutually_exclusive_group(required=True)
+    def which(p, required: bool = True):
+        g = p.add_mutually_exclusive_group(required=required)
         g.add_argument("--iteration", type=int, metavar="K",
-                       help="the policy that collected batch K (K = number of iterations: the final policy)")
+                       help="the policy that collected batch K (K = number of iterations: the final policy"
+                       + (", the default)" if not required else ")"))
         g.add_argument("--epoch", type=int, metavar="E",
                        help="the converged policy of epoch E (the one that acted when its expansion was decided; "
                        "the final policy for the last epoch)")
@@ -153,11 +152,15 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--region", type=int, help="another region (at that iteration)")
     p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
-    p = command("evaluate", "fresh rollouts of a rebuilt policy: J with a 95%% CI")
+    p = command("evaluate", "fresh episodes of a rebuilt policy: J with a 95 percent CI. With no options: the final "
+                "policy on the run's own evaluation stream, which reproduces the recorded /run/evaluation exactly")
     p.add_argument("run", metavar="RUN.mcap")
-    which(p)
-    p.add_argument("--episodes", type=int, required=True, metavar="N")
-    p.add_argument("--seed", type=int, required=True, metavar="S")
+    which(p, required=False)
+    p.add_argument("--episodes", type=int, metavar="N",
+                   help="number of fresh episodes (default: those of the recorded evaluation, else the preset's: "
+                   "10000 for LQR and Minigolf, 200 for MuJoCo)")
+    p.add_argument("--seed", type=int, metavar="S", help="seed of the evaluation stream SeedSequence(S, spawn_key=(k, 2)) "
+                   "for the policy after k iterations (default: the run's seed)")
     p = command("to-rerun", "build the Rerun view (.rrd) of a recording, through the same code as live recording")
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("-o", "--out", metavar="OUT.rrd", help="default: RUN.rrd next to RUN.mcap")
@@ -242,29 +245,36 @@ class ProgressPrinter:
         pass
 
 
-def _summary(result, printer: ProgressPrinter, elapsed: float) -> str:
+EXPANSION_STOPS = {
+    "no valid split": "stopped: an attempt found no valid split (Algorithm 1, line 10)",
+    "max splits": "stopped: --max-splits reached",
+    "": "still open at the end",
+}
+
+
+def _summary(result, elapsed: float) -> str:
     c = result.config
-    tail = result.J[-min(10, len(result.J)) :]
+    n = len(result.J)
+    tail = result.J[-min(10, n):]
     lines = [
-        f"done: {len(result.J)} iterations in {elapsed:.1f} s ({result.reason})",
-        f"  final J (batch mean, last {len(tail)} iterations): {tail.mean():.4f}",
-        f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}",
+        f"done: all {n} iterations in {elapsed:.1f} s",
+        f"  J, batch mean of the last {len(tail)} iterations: {tail.mean():.5g}",
     ]
-    if c.algo == "gaps":
-        stopped = f"; expansion stopped: {result.expansion_stopped}" if result.expansion_stopped else ""
-        lines.append(f"  expansions: {result.n_splits} at iterations {result.split_iterations}{stopped}")
-    env = make_env(c.env, threads=c.threads)
-    if c.env.startswith("lqr") and c.algo == "gpomdp":
-        exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  exact J of the final policy: {exact:.4f}")
-    else:
-        episodes = int(np.clip(EVALUATION_STEPS // c.horizon, 100, 10_000))
-        ev = evaluate(env, result.policy, episodes, c.horizon, c.gamma, seed=c.seed + 1_000_003)
-        low, high = ev.ci95
-        lines.append(f"  J of the final policy ({ev.episodes} fresh episodes): {ev.J:.4f}  95% CI [{low:.4f}, {high:.4f}]")
+    ev = result.evaluation
+    if ev is not None:
+        lines.append(f"  J of the final policy, {ev.episodes} fresh episodes: {ev.J:.5g}   "
+                     f"95% CI [{ev.ci95_low:.5g}, {ev.ci95_high:.5g}]")
     if c.env.startswith("lqr"):
+        env = make_env(c.env)
+        if c.algo == "gpomdp":
+            exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
+            lines.append(f"  J of the final policy, exact: {exact:.5g}")
         _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  best linear policy (exact): {best:.4f}")
+        lines.append(f"  J of the best linear policy, exact: {best:.5g}")
+    lines.append(f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}")
+    if c.algo == "gaps":
+        at = f" at iterations {result.split_iterations}" if result.split_iterations else ""
+        lines.append(f"  expansions: {result.n_splits}{at}; expansion {EXPANSION_STOPS[result.expansion_stopped]}")
     return "\n".join(lines)
 
 
@@ -347,11 +357,7 @@ def _train(args: argparse.Namespace) -> int:
         return 130
     finally:
         recorder.close()
-    try:
-        print(_summary(result, printer, time.monotonic() - t0))
-    except KeyboardInterrupt:
-        print("\ngaps train: interrupted during the final evaluation; the recording is complete", file=sys.stderr)
-        return 130
+    print(_summary(result, time.monotonic() - t0))
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
     if rrd_path is not None:

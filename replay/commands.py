@@ -8,12 +8,11 @@ import sys
 
 import numpy as np
 
-from gaps.envs import make_env
-from gaps.evaluate import evaluate
 from recorders.mcap_reader import RecordingError
 from recorders.rerun_view import to_rerun
 
 from .diff import diff
+from .evaluation import evaluate
 from .recheck import recheck
 from .run import open_run
 from .whatif import plot_whatif, whatif
@@ -157,20 +156,17 @@ def cmd_whatif(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    if not 2 <= args.episodes <= 10_000_000:
-        raise ValueError(f"--episodes must be in 2..10000000; got {args.episodes}")
     with open_run(args.run) as run:
-        k = _resolve(run, args)
-        policy = run.policy_at(iteration=k)
-        c = run.config
-    ev = evaluate(make_env(c.env, threads=c.threads), policy, args.episodes, c.horizon, c.gamma, args.seed)
-    low, high = ev.ci95
-    d = {"iteration": k, "episodes": ev.episodes, "seed": args.seed, "J": ev.J, "ci95": [low, high]}
+        ev = evaluate(run, args.episodes, args.seed, iteration=args.iteration, epoch=args.epoch)
     if args.json:
-        _print_json(d)
-    else:
-        print(f"iteration {k}: J = {ev.J:.6g}  95% CI [{low:.6g}, {high:.6g}]  ({ev.episodes} episodes, seed {args.seed})")
-    return 0
+        _print_json(ev.as_dict())
+        return 0
+    print(f"iteration {ev.iteration}: J = {ev.J:.6g}  95% CI [{ev.ci95_low:.6g}, {ev.ci95_high:.6g}]  "
+          f"({ev.episodes} episodes, seed {ev.seed}, spawn key {ev.seed_spawn_key})")
+    if ev.matches_record is not None:
+        print("  equals the recorded /run/evaluation exactly" if ev.matches_record
+              else "  DIFFERS from the recorded /run/evaluation")
+    return 0 if ev.matches_record is not False else 1
 
 
 def cmd_diff(args) -> int:

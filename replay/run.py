@@ -16,7 +16,7 @@ import numpy as np
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import SeekingReader
 
-from gaps.events import IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
+from gaps.events import IterationDone, RunEvaluated, RunFinished, RunStarted, SplitApplied, SplitSearched
 from gaps.gpomdp import GradientEstimate, estimate_gradient
 from gaps.partition import Partition
 from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
@@ -70,15 +70,9 @@ class Run:
         self._events = None
         if self._index is not None:
             self.complete, self.problem = True, ""
-            small = [m for m in self._index.messages(("/run/started", "/split/applied", "/run/finished"))]
-            events = []
-            for topic, msg in small:
-                if topic == "/run/started":
-                    events.append(codec.decode_run_started(msg))
-                elif topic == "/split/applied":
-                    events.append(codec.decode_split_applied(msg))
-                else:
-                    events.append(codec.decode_run_finished(msg))
+            decoders = {"/run/started": codec.decode_run_started, "/split/applied": codec.decode_split_applied,
+                        "/run/evaluation": codec.decode_run_evaluation, "/run/finished": codec.decode_run_finished}
+            events = [decoders[topic](msg) for topic, msg in self._index.messages(tuple(decoders))]
             try:
                 with open(self.path, "rb") as f:
                     reader = SeekingReader(f, record_size_limit=RECORD_SIZE_LIMIT)
@@ -90,7 +84,7 @@ class Run:
             rec = read_recording(self.path)
             self.complete, self.problem, self.metadata = rec.complete, rec.problem, rec.metadata
             self._events = rec.events
-            events = [e for e in rec.events if isinstance(e, (RunStarted, SplitApplied, RunFinished))]
+            events = [e for e in rec.events if isinstance(e, (RunStarted, SplitApplied, RunEvaluated, RunFinished))]
             self.n_iterations = len(rec.iterations)
             self._iterations = {e.iteration: e for e in rec.iterations}
         started = [e for e in events if isinstance(e, RunStarted)]
@@ -102,6 +96,8 @@ class Run:
         self.splits: list[SplitApplied] = [e for e in events if isinstance(e, SplitApplied) and e.iteration < self.n_iterations]
         finished = [e for e in events if isinstance(e, RunFinished)]
         self.finished: RunFinished | None = finished[0] if finished else None
+        evaluations = [e for e in events if isinstance(e, RunEvaluated) and e.iterations <= self.n_iterations]
+        self.evaluation: RunEvaluated | None = evaluations[-1] if evaluations else None  # /run/evaluation
 
     def _count_iterations(self) -> int:
         """Iterations present in full: the summary's counts, confirmed by reading the last ones

@@ -11,7 +11,10 @@ from pathlib import Path
 
 import pytest
 
+import replay
 from gaps import Config
+from gaps.envs import make_env
+from gaps.lqr_exact import expected_return
 from replay.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -46,11 +49,20 @@ def test_top_level_help_lists_train():
     assert result.returncode == 0 and "train" in result.stdout
 
 
-def test_short_training_run_prints_progress_and_summary():
-    result = run_cli("train", "--env", "lqr1d", "--algo", "gpomdp", "--iterations", "30", "--batch", "20", "--seed", "1")
+def test_short_training_run_prints_progress_and_summary(tmp_path):
+    result = run_cli("train", "--env", "lqr1d", "--algo", "gpomdp", "--iterations", "30", "--batch", "20", "--seed", "1",
+                     "--eval-episodes", "500", "--out", str(tmp_path / "r"))
     assert result.returncode == 0, result.stderr
     assert "[30/30]" in result.stderr
-    assert "final J" in result.stdout and "exact J of the final policy" in result.stdout and "best linear policy" in result.stdout
+    with replay.open(tmp_path / "r.mcap") as run:
+        ev, K, c = run.evaluation, run.policy_at(iteration=30).K, run.config
+    env = make_env("lqr1d")
+    printed = dict(re.findall(r"J of the (final policy, 500 fresh episodes|final policy, exact|best linear policy, "
+                              r"exact): (-?[0-9.]+)", result.stdout))
+    assert float(printed["final policy, 500 fresh episodes"]) == pytest.approx(ev.J, rel=1e-4)
+    assert ev.episodes == 500 and ev.iterations == 30
+    assert float(printed["final policy, exact"]) == pytest.approx(expected_return(env, K, c.sigma, c.horizon, c.gamma), rel=1e-4)
+    assert float(printed["best linear policy, exact"]) == pytest.approx(-14.0463, abs=1e-3)
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,10 @@ from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
 from gaps import Config, ListRecorder, train
-from gaps.events import IterationDone, RunStarted, SplitApplied, SplitSearched, Tee
+import replay
+from gaps.envs import make_env
+from gaps.events import IterationDone, RunEvaluated, RunStarted, SplitApplied, SplitSearched, Tee
+from gaps.rollout import rollout
 from gaps.policies import GaussianMean, PiecewisePolicy
 from recorders.mcap_reader import RecordingError
 from recorders.mcap_recorder import McapRecorder
@@ -84,6 +87,22 @@ def test_policy_at_epoch_equals_the_live_policy(recorded):
         a2, r2 = expected.act(states, np.random.default_rng(np.random.SeedSequence(e)))
         np.testing.assert_array_equal(a1, a2)
         np.testing.assert_array_equal(r1, r2)
+
+
+def test_recorded_evaluation_is_reproduced_from_the_record(recorded):
+    path, live = recorded
+    (ev,) = live.of(RunEvaluated)
+    with open_run(path) as run:
+        assert run.evaluation == ev and ev.iterations == run.n_iterations
+        again = replay.evaluate(run)  # defaults: the recorded episodes, the run's seed and stream
+        assert again.matches_record and (again.J, again.J_stderr, again.episodes) == (ev.J, ev.J_stderr, ev.episodes)
+        # The same stream, drawn independently of replay: the final policy of the record.
+        policy = run.policy_at(iteration=run.n_iterations)
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(run.config.seed, spawn_key=(run.n_iterations, 2))))
+        returns = rollout(make_env(run.config.env), policy, ev.episodes, run.config.horizon, rng).returns(run.config.gamma)
+        assert returns.mean() == ev.J
+        other = replay.evaluate(run, 300, seed=5)
+        assert other.matches_record is None and other.J != ev.J and other.episodes == 300
 
 
 def test_policy_at_iteration_and_batch(recorded):
@@ -260,7 +279,9 @@ def test_cli_replay_commands(recorded, tmp_path):
             assert set(r) == {"low", "high", "theta"} and len(r["theta"]) == 1
     assert gaps_cli("replay", "recheck", path).returncode == 0
     ev = json.loads(gaps_cli("replay", "evaluate", path, "--epoch", "0", "--episodes", "500", "--seed", "1", "--json").stdout)
-    assert ev["episodes"] == 500 and ev["ci95"][0] < ev["J"] < ev["ci95"][1]
+    assert ev["episodes"] == 500 and ev["ci95"][0] < ev["J"] < ev["ci95"][1] and ev["matches_record"] is None
+    default = gaps_cli("replay", "evaluate", path, "--json")  # the final policy on the run's own stream
+    assert default.returncode == 0 and json.loads(default.stdout)["matches_record"] is True
     wi = gaps_cli("replay", "whatif", path, "--search", "0", "--alpha", "0.2", "--plot", str(tmp_path / "p.png"))
     assert wi.returncode == 0 and (tmp_path / "p.png").exists()
     assert gaps_cli("replay", "diff", path, path).returncode == 0
