@@ -38,6 +38,10 @@ class ConstantStep:
     def state(self) -> dict[str, np.ndarray]:
         return {}
 
+    def load_state(self, state: dict[str, np.ndarray], n_params: int) -> None:
+        if state:
+            raise ValueError(f"a constant step has no state; got {sorted(state)}")
+
 
 @dataclass
 class Adam:
@@ -73,6 +77,15 @@ class Adam:
 
     def state(self) -> dict[str, np.ndarray]:
         return {"m": self.m.copy(), "v": self.v.copy(), "t": np.array(self.t)}
+
+    def load_state(self, state: dict[str, np.ndarray], n_params: int) -> None:
+        """Continue from `state()` as recorded (the inverse of `state`)."""
+        if set(state) != {"m", "v", "t"}:
+            raise ValueError(f"Adam state needs m, v and t; got {sorted(state)}")
+        m, v, t = (np.asarray(state[k]) for k in ("m", "v", "t"))
+        if m.shape != (n_params,) or v.shape != (n_params,) or t.shape != () or t.dtype.kind not in "iu":
+            raise ValueError(f"Adam state of shapes m {m.shape}, v {v.shape}, t {t.shape} for {n_params} parameters")
+        self.m, self.v, self.t, self.n_params = m.astype(float), v.astype(float), int(t), n_params
 
 
 def make_optimizer(kind: str, step_size: float, n_params: int, beta1: float, beta2: float, eps: float):

@@ -148,21 +148,31 @@ def encode_iteration(e: IterationDone, record_dtype: str) -> dict[str, object]:
     }
 
 
+def decode_update(u, where: str) -> dict[str, object]:
+    """The arrays of an IterationUpdate message."""
+    return {
+        "params_before": _arr(u, "params_before", where),
+        "grad_applied": _arr(u, "grad_applied", where),
+        "params_after": _arr(u, "params_after", where),
+        "optimizer_state": {n.name: decode_array(n.array, f"{where}.optimizer_state.{n.name}") for n in u.optimizer_state},
+    }
+
+
 def decode_iteration(parts: dict[str, object]) -> IterationDone:
-    s, b, g, u = (parts[t] for t in ("/iteration/scalars", "/iteration/batch", "/iteration/gradient", "/iteration/update"))
+    """The IterationDone of an iteration's messages; without a /iteration/batch message (a record
+    made with --record-batches searches or none) its batch is None."""
+    s, g, u = (parts[t] for t in ("/iteration/scalars", "/iteration/gradient", "/iteration/update"))
+    b = parts.get("/iteration/batch")
     where = f"iteration {s.iteration}"
     return IterationDone(
         iteration=int(s.iteration),
         epoch=int(s.epoch),
         seed_spawn_key=tuple(int(x) for x in s.seed_spawn_key),
-        batch=Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive", "regions"))),
+        batch=None if b is None else Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive", "regions"))),
         grad_mean=_arr(g, "grad_mean", where),
         grad_per_trajectory=_arr(g, "grad_per_trajectory", where),
         baseline=_arr(g, "baseline", where),
-        params_before=_arr(u, "params_before", where),
-        grad_applied=_arr(u, "grad_applied", where),
-        params_after=_arr(u, "params_after", where),
-        optimizer_state={n.name: decode_array(n.array, f"{where}.optimizer_state.{n.name}") for n in u.optimizer_state},
+        **decode_update(u, where),
         J=s.J,
         J_stderr=s.J_stderr,
         grad_norm=s.grad_norm,

@@ -82,6 +82,7 @@ class McapRecorder:
         except FileExistsError:
             raise RecordingExists(f"{self.path} exists; refusing to overwrite it (use --force)") from None
         self.record_dtype = record_dtype
+        self.compression = compression
         self._dtype = RECORD_DTYPES[record_dtype]
         self._command_line = list(sys.argv if command_line is None else command_line)
         # Chunks are cut by flush() once per iteration; the size limit only guards huge iterations.
@@ -141,7 +142,6 @@ class McapRecorder:
             self._writer.flush()
 
     def _run_started(self, e: RunStarted) -> None:
-        self._seed = e.config.seed
         started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION)
         run = {
             "format_version": str(FORMAT_VERSION),
@@ -149,14 +149,57 @@ class McapRecorder:
             "seed": str(e.config.seed),
             "command_line": " ".join(self._command_line),
             "record_dtype": self.record_dtype,
+            "compression": self.compression,
             **git_state(),
         }
-        self._writer.add_metadata("gaps.run", run)
-        self._writer.add_metadata("gaps.versions", package_versions())
+        self._write_metadata(run, e.config.seed)
         self._write("/run/started", started, -1)
         self._write("/partition", codec.encode_partition_snapshot(0, 0, e.partition, e.initial_params), -1)
         self._wall_clock("start", -1, -1)
         self._writer.flush()
+
+    def _write_metadata(self, run: dict[str, str], seed: int) -> None:
+        self._seed = seed
+        self._writer.add_metadata("gaps.run", run)
+        self._writer.add_metadata("gaps.versions", package_versions())
+
+    # -- continuing a record (gaps resume) --------------------------------------------------
+
+    @classmethod
+    def continuing(cls, path: str | os.PathLike, *, seed: int, record_dtype: str = "float64",
+                   compression: str = "zstd", force: bool = False) -> "McapRecorder":
+        """A recorder for a record that continues another one (`replay.resume`).
+
+        The caller copies the original's messages with `copy_message` / `end_chunk`, writes the
+        metadata with `write_run_metadata`, then feeds the continued run's events to `record`
+        as usual (RunStarted excluded: it is among the copied messages).
+        """
+        recorder = cls(path, force=force, record_dtype=record_dtype, compression=compression)
+        recorder._seed = seed
+        return recorder
+
+    def write_run_metadata(self, run: dict[str, str]) -> None:
+        """The `gaps.run` and `gaps.versions` metadata records (of a continued record)."""
+        self._write_metadata(run, self._seed)
+
+    @property
+    def file(self):
+        return self._file
+
+    def sync(self) -> None:
+        """Everything written so far, on disk (fsync)."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+
+    def copy_message(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
+        """Write an already-serialized message of `topic` as it stands (times and bytes kept)."""
+        self._writer.add_message(self._channel(topic), log_time=log_time, data=data, publish_time=publish_time)
+
+    def end_chunk(self, completed_iterations: int | None = None) -> None:
+        """Close the current chunk (one per iteration, as in a live run) and flush it."""
+        self._writer.flush()
+        if completed_iterations is not None:
+            self.iterations_written = completed_iterations
 
     def _iteration_done(self, e: IterationDone) -> None:
         for topic, msg in codec.encode_iteration(e, self._dtype).items():

@@ -23,12 +23,14 @@ from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import best_linear_policy, expected_return
-from gaps.train import TrainingDiverged, train
+from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import McapRecorder, RecordingExists, default_recording_path
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
-from recorders.rerun_view import view
+from recorders.mcap_reader import RecordingError
+from recorders.rerun_view import to_rerun, view
 
 from .commands import run_command
+from .resume import NothingToResume, ResumeError, prepare_resume
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -97,6 +99,21 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
                      "(see docs/rerun.md); the MCAP record is written either way")
     train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    resume = sub.add_parser(
+        "resume", help="continue a run from its record (cut by a crash, Ctrl-C or a full disk), exactly",
+        description="Continue the run recorded in RUN.mcap from the end of its last complete iteration, with the "
+        "record's settings. The continued record is identical (every message but the wall clock) to the record of "
+        "the same run never interrupted; it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
+        "held) unless --out is given. See docs/resume.md.",
+    )
+    resume.add_argument("run", metavar="RUN.mcap")
+    resume.add_argument("--iterations", type=int, metavar="N", help="run to N iterations in all (default: the "
+                        "record's setting); more than recorded extends a finished run")
+    resume.add_argument("--out", metavar="NEW.mcap", help="write the continued record to NEW.mcap and leave RUN.mcap "
+                        "as it is")
+    resume.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    resume.add_argument("--no-rerun", action="store_true", help="do not rebuild the Rerun view (.rrd) from the record")
+    resume.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     _add_replay_parser(sub)
     sub.add_parser("envs", help="list the environments and their presets (appendix C)",
                    description="The environments and the settings their presets fill in.")
@@ -203,10 +220,11 @@ class StopRequest:
 class ProgressPrinter:
     """A recorder that prints progress lines to a stream (stderr)."""
 
-    def __init__(self, stream=sys.stderr, every_seconds: float = 1.0, quiet: bool = False) -> None:
+    def __init__(self, stream=sys.stderr, every_seconds: float = 1.0, quiet: bool = False, total: int = 0,
+                 first: int = 0) -> None:
         self.stream, self.every, self.quiet = stream, every_seconds, quiet
         self.start = self.last = time.monotonic()
-        self.total = 0
+        self.total, self.first = total, first  # first: the iteration this process starts at
         self.last_iteration: IterationDone | None = None
 
     def _say(self, text: str) -> None:
@@ -234,7 +252,7 @@ class ProgressPrinter:
             now = time.monotonic()
             if now - self.last >= self.every or event.iteration + 1 == self.total:
                 self.last = now
-                rate = (event.iteration + 1) / max(now - self.start, 1e-9)
+                rate = (event.iteration + 1 - self.first) / max(now - self.start, 1e-9)
                 self._say(
                     f"  [{event.iteration + 1:>{len(str(self.total))}}/{self.total}] J {event.J:10.4g}  "
                     f"|grad| {event.grad_norm:9.3g}  regions {event.n_regions_after:3d}  "
@@ -276,6 +294,42 @@ def _summary(result, elapsed: float) -> str:
         at = f" at iterations {result.split_iterations}" if result.split_iterations else ""
         lines.append(f"  expansions: {result.n_splits}{at}; expansion {EXPANSION_STOPS[result.expansion_stopped]}")
     return "\n".join(lines)
+
+
+def _resume(args: argparse.Namespace) -> int:
+    command_line = ["gaps", *sys.argv[1:]]
+    try:
+        res = prepare_resume(args.run, iterations=args.iterations, out=args.out, force=args.force,
+                             command_line=command_line)
+    except NothingToResume as e:
+        print(f"gaps resume: {e}")
+        return 0
+    except (ResumeError, RecordingError, RecordingExists) as e:
+        print(f"gaps resume: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"gaps resume: error: {e.filename or args.run}: {e.strerror}", file=sys.stderr)
+        return 2
+    try:
+        res.publish()
+    except BaseException:
+        res.abandon()
+        raise
+    c = res.config
+    print(f"gaps resume: {res.path}: continuing {c.algo} on {c.env}, seed {c.seed}, at iteration "
+          f"{res.kept_iterations} of {c.iterations}", file=sys.stderr)
+    for note in res.notes:
+        print(f"  note: {note}", file=sys.stderr)
+    printer = ProgressPrinter(quiet=args.quiet, total=c.iterations, first=res.kept_iterations)
+    try:
+        code = _run_training("gaps resume", c, Tee(res.recorder, printer), printer, res.path, None, start=res.state,
+                             completed=res.kept_iterations)
+    finally:
+        res.release()
+    if not args.no_rerun:
+        rrd = to_rerun(res.path, force=True)
+        print(f"  rerun view (rebuilt from the record): {rrd}")
+    return code
 
 
 def _envs() -> int:
@@ -342,18 +396,24 @@ def _train(args: argparse.Namespace) -> int:
         recorder = Tee(*sinks, printer)
         also = f" (view: {rrd_path})" if rrd_path else ""
         print(f"gaps train: recording to {path}{also}", file=sys.stderr)
+    return _run_training("gaps train", config, recorder, printer, path, rrd_path)
+
+
+def _run_training(command: str, config: Config, recorder, printer: ProgressPrinter, path: Path | None,
+                  rrd_path: Path | None, start: TrainState | None = None, completed: int = 0) -> int:
+    """Train (or continue from `start`) into `recorder`; Ctrl-C stops after the iteration."""
     t0 = time.monotonic()
     stop = StopRequest()
     try:
         with stop:
-            result = train(config, Tee(recorder, stop))
+            result = train(config, Tee(recorder, stop), start=start)
     except TrainingDiverged as e:
-        print(f"gaps train: diverged: {e}", file=sys.stderr)
+        print(f"{command}: diverged: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        it = printer.last_iteration.iteration + 1 if printer.last_iteration else 0
+        it = printer.last_iteration.iteration + 1 if printer.last_iteration else completed
         saved = f"; the recording is complete up to there: {path}" if path else ""
-        print(f"\ngaps train: interrupted after {it} complete iterations{saved}", file=sys.stderr)
+        print(f"\n{command}: interrupted after {it} complete iterations{saved}", file=sys.stderr)
         return 130
     finally:
         recorder.close()
@@ -375,6 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "train":
             return _train(args)
+        if args.command == "resume":
+            return _resume(args)
         if args.command == "envs":
             return _envs()
         if args.command == "view":

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field, fields, is_dataclass
 import numpy as np
 
 from gaps.convergence import ConvergenceTest
-from gaps.events import ListRecorder, SplitSearched, SplitTestSettings
+from gaps.events import ListRecorder, SplitSearched
 from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
-from gaps.train import expand
+from gaps.train import expand, split_test_settings
 
 from .run import Recomputed, Run
 
@@ -168,53 +168,63 @@ def recheck(run: Run) -> RecheckReport:
     for k in sorted(set(by_iteration) ^ due):
         what = "attempt without a due convergence test" if k in by_iteration else "no attempt where one was due"
         report.differences.append(Difference(k, "attempt timing", what))
-    p = run.started.params_per_region
     for k, recorded in sorted(by_iteration.items()):
         report.attempts += 1
         redone = recomputed.get(k) or run.recompute(k)  # (a search past a stop the walk broke at)
-        it, policy, grad = redone.iteration, redone.policy, redone.grad
-        batch = it.batch
-        regions = policy.partition.locate(batch.states[:, :-1])
-        if not np.array_equal(regions[batch.alive], batch.regions[batch.alive]):
-            report.differences.append(Difference(k, "regions", "stored region indices differ from the partition's"))
-        found: list[str] = []  # the gradient itself was compared in _walk_iterations
-        live = ListRecorder()
-        settings = SplitTestSettings(c.alpha, c.candidates, c.min_angles)  # from the config, not the record
-        split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
-        redone = live.of(SplitSearched)
-        if len(redone) != len(recorded):
-            found.append(f"{len(recorded)} searches recorded, {len(redone)} recomputed")
-        for a, b in zip(recorded, redone):
-            _compare(a, b, f"search {a.attempt}", found)
-        recorded_split = splits.get(k)
-        if (split is None) != (recorded_split is None):
-            found.append(f"decision: {'a split' if recorded_split else 'no split'} recorded, "
-                         f"{'a split' if split else 'no split'} recomputed")
-        elif split is not None:
-            result, post_grad, new_policy = split
-            for name, a, b in (("region", recorded_split.region, result.region), ("axis", recorded_split.axis, result.axis),
-                               ("threshold", recorded_split.threshold, result.threshold),
-                               ("new_region", recorded_split.new_region, new_policy.n_regions - 1),
-                               ("new_epoch", recorded_split.new_epoch, it.epoch + 1),
-                               ("grad_left", recorded_split.grad_left, result.grad_left),
-                               ("grad_right", recorded_split.grad_right, result.grad_right)):
-                _compare(a, b, f"split.{name}", found)
-            _compare(it.grad_applied, post_grad, "post-split gradient", found)
-            if not recorded_split.partition.equals(new_policy.partition):
-                found.append("partition after the split differs")
-            report.expansions += 1
-        for s in recorded:  # Lemma 3.1 on the stored samples, every candidate
-            r = s.result
-            if len(r.thresholds) == 0:
-                continue
-            block = slice(r.region * p, (r.region + 1) * p)
-            left, right = candidate_gradients(batch.states[:, :-1, r.axis], region_steps(batch, r.region),
-                                              grad.step_terms[:, :, block], r.thresholds)
-            parent = grad.per_trajectory[:, block]
-            scale = max(np.abs(parent).max(), np.abs(left).max(), 1e-300)
-            err = float(np.abs(left + right - parent[None]).max() / scale)
-            report.lemma_max_relative_error = max(report.lemma_max_relative_error, err)
-            if err > LEMMA_TOLERANCE:
-                found.append(f"Lemma 3.1: left + right differs from the parent by {err:.3g} (relative), search {s.attempt}")
+        found, lemma_error, expanded = check_attempt(run.started, redone, recorded, splits.get(k))
+        report.lemma_max_relative_error = max(report.lemma_max_relative_error, lemma_error)
+        report.expansions += expanded
         report.differences.extend(Difference(k, "split search", f) for f in found)
     return report
+
+
+def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], recorded_split) -> tuple[list[str], float, int]:
+    """Re-run the expansion attempt of one iteration on its stored batch and compare it with the
+    recorded searches and split. Returns (differences, Lemma 3.1 max relative error, 1 if it
+    expanded else 0)."""
+    c, p = started.config, started.params_per_region
+    it, policy, grad = redone.iteration, redone.policy, redone.grad
+    k, batch = it.iteration, it.batch
+    found: list[str] = []  # the gradient itself is compared per iteration
+    regions = policy.partition.locate(batch.states[:, :-1])
+    if not np.array_equal(regions[batch.alive], batch.regions[batch.alive]):
+        found.append("stored region indices differ from the partition's")
+    live = ListRecorder()
+    split = expand(policy, batch, grad, c, split_test_settings(c), it.epoch, k, p, live)  # settings: from the config
+    redone_searches = live.of(SplitSearched)
+    if len(redone_searches) != len(recorded):
+        found.append(f"{len(recorded)} searches recorded, {len(redone_searches)} recomputed")
+    for a, b in zip(recorded, redone_searches):
+        _compare(a, b, f"search {a.attempt}", found)
+    expanded = 0
+    if (split is None) != (recorded_split is None):
+        found.append(f"decision: {'a split' if recorded_split else 'no split'} recorded, "
+                     f"{'a split' if split else 'no split'} recomputed")
+    elif split is not None:
+        result, post_grad, new_policy = split
+        for name, a, b in (("region", recorded_split.region, result.region), ("axis", recorded_split.axis, result.axis),
+                           ("threshold", recorded_split.threshold, result.threshold),
+                           ("new_region", recorded_split.new_region, new_policy.n_regions - 1),
+                           ("new_epoch", recorded_split.new_epoch, it.epoch + 1),
+                           ("grad_left", recorded_split.grad_left, result.grad_left),
+                           ("grad_right", recorded_split.grad_right, result.grad_right)):
+            _compare(a, b, f"split.{name}", found)
+        _compare(it.grad_applied, post_grad, "post-split gradient", found)
+        if not recorded_split.partition.equals(new_policy.partition):
+            found.append("partition after the split differs")
+        expanded = 1
+    lemma = 0.0
+    for s in recorded:  # Lemma 3.1 on the stored samples, every candidate
+        r = s.result
+        if len(r.thresholds) == 0:
+            continue
+        block = slice(r.region * p, (r.region + 1) * p)
+        left, right = candidate_gradients(batch.states[:, :-1, r.axis], region_steps(batch, r.region),
+                                          grad.step_terms[:, :, block], r.thresholds)
+        parent = grad.per_trajectory[:, block]
+        scale = max(np.abs(parent).max(), np.abs(left).max(), 1e-300)
+        err = float(np.abs(left + right - parent[None]).max() / scale)
+        lemma = max(lemma, err)
+        if err > LEMMA_TOLERANCE:
+            found.append(f"Lemma 3.1: left + right differs from the parent by {err:.3g} (relative), search {s.attempt}")
+    return found, lemma, expanded

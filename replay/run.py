@@ -57,6 +57,15 @@ def rebuild_policy(started: RunStarted, params: np.ndarray, partition: Partition
     return PiecewisePolicy(partition, theta, base)
 
 
+def recompute(started: RunStarted, it: IterationDone, partition: Partition | None) -> Recomputed:
+    """Iteration `it` as recorded, the policy that acted (under `partition`), and its gradient
+    recomputed from the stored batch with the run's estimator."""
+    policy = rebuild_policy(started, it.params_before, partition)
+    b, c = it.batch, started.config
+    scores = policy.step_scores(b.states[:, :-1], b.actions, b.regions)
+    return Recomputed(it, policy, estimate_gradient(scores, b.rewards, b.alive, c.gamma, c.estimator, c.baseline))
+
+
 class Run:
     def __init__(self, path: str | Path) -> None:
         try:
@@ -194,11 +203,7 @@ class Run:
     def recompute(self, k: int) -> "Recomputed":
         """Iteration k as recorded, the policy that acted, and its gradient recomputed from the
         stored batch with the run's estimator (the inputs of every re-check and what-if)."""
-        it = self.iteration(k)
-        policy = rebuild_policy(self.started, it.params_before, self.partition_at(k))
-        b, c = it.batch, self.config
-        scores = policy.step_scores(b.states[:, :-1], b.actions, b.regions)
-        return Recomputed(it, policy, estimate_gradient(scores, b.rewards, b.alive, c.gamma, c.estimator, c.baseline))
+        return recompute(self.started, self.iteration(k), self.partition_at(k))
 
     def resolve(self, iteration: int | None = None, epoch: int | None = None) -> int:
         """The iteration index meant by iteration= or epoch= (exactly one of them)."""

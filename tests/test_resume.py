@@ -1,0 +1,226 @@
+"""Exact resume: a record cut anywhere continues to the record of the run never interrupted.
+
+Identity is checked message by message: every topic but /run/wall_clock, serialized bytes and
+log/publish times (`record_messages`). Cuts are made by truncating a complete record at chosen
+byte offsets (what a kill -9 or a full disk leaves, and harsher: offsets inside chunks), by
+kill -9 of real training processes, and by Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+from gaps import Config, TrainingDiverged, train
+from gaps.events import IterationDone, RunEvaluated, RunFinished
+from recorders.mcap_reader import RecordingError, read_recording
+from recorders.mcap_recorder import McapRecorder
+from replay.resume import NothingToResume, ResumeError, prepare_resume, resume
+from replay.run import open_run
+
+REPO = Path(__file__).resolve().parent.parent
+WALL_CLOCK = "/run/wall_clock"
+
+CONFIGS = {
+    "gpomdp-lqr1d": dict(env="lqr1d", algo="gpomdp", iterations=80),
+    "gaps-lqr1d-constant": dict(env="lqr1d", algo="gaps", iterations=220),  # splits at 10, 20, 156, 184
+    "gaps-lqr1d-adam-retries": dict(env="lqr1d", algo="gaps", iterations=200, optimizer="adam", step_size=0.01,
+                                    expansion_retries=1000, max_splits=6),
+    "gaps-lqr2d": dict(env="lqr2d", algo="gaps", iterations=120, optimizer="adam", step_size=0.01,
+                       expansion_retries=5),
+    "gpomdp-lqr2d": dict(env="lqr2d", algo="gpomdp", iterations=60),
+    "gaps-minigolf": dict(env="minigolf", algo="gaps", iterations=50, batch=40, max_epoch_iterations=12,
+                          expansion_retries=3, eval_episodes=200),
+    "gpomdp-minigolf": dict(env="minigolf", algo="gpomdp", iterations=30, batch=40, eval_episodes=200),
+}
+SWIMMER = dict(env="swimmer", algo="gaps", iterations=8, batch=8, horizon=30, max_epoch_iterations=3,
+               expansion_retries=3, eval_episodes=8, threads=1)
+
+
+def record_messages(path) -> dict[str, list[tuple[int, int, bytes]]]:
+    """topic -> [(log_time, publish_time, data)] of every message but the wall clock."""
+    out, channels = defaultdict(list), {}
+    with open(path, "rb") as f:
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Channel):
+                channels[r.id] = r.topic
+            elif isinstance(r, Message) and channels[r.channel_id] != WALL_CLOCK:
+                out[channels[r.channel_id]].append((r.log_time, r.publish_time, r.data))
+    return dict(out)
+
+
+def assert_identical(path, reference) -> None:
+    got, want = record_messages(path), record_messages(reference)
+    assert sorted(got) == sorted(want), (sorted(got), sorted(want))
+    for topic in want:
+        assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
+        for i, (a, b) in enumerate(zip(got[topic], want[topic])):
+            assert a == b, f"{topic} message {i} differs"
+
+
+def record(config: dict, path: Path) -> Path:
+    rec = McapRecorder(path, command_line=["test"])
+    try:
+        train(Config(**config), rec)
+    finally:
+        rec.close()
+    return path
+
+
+def chunk_ends(path: Path) -> dict[int, int]:
+    """Iteration k -> byte offset just after its chunk (and message indexes): a cut there keeps
+    iterations 0..k exactly. Key -1: the run's start; key "first": where the first chunk begins."""
+    with open(path, "rb") as f:
+        indexes = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    ends = {"first": indexes[0].chunk_start_offset}
+    for ci, following in zip(indexes, indexes[1:]):
+        ends[ci.message_start_time // 1_000_000_000 - 1] = following.chunk_start_offset
+    return ends
+
+
+def cut_copy(full: Path, at: int, dest: Path) -> Path:
+    dest.write_bytes(full.read_bytes()[:at])
+    return dest
+
+
+@pytest.fixture(scope="module")
+def references(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("resume-ref")
+    return {name: record(c, folder / f"{name}.mcap") for name, c in CONFIGS.items()}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_cut_anywhere_then_resume_is_identical(name, references, tmp_path):
+    full = references[name]
+    size = full.stat().st_size
+    ends = chunk_ends(full)
+    with open_run(full) as run:
+        splits = run.expansions
+    first_chunk_end = ends[-1]  # the run's start: RunStarted and the first partition
+    rng = np.random.default_rng(np.random.SeedSequence(abs(hash(name)) % 2**32))
+    offsets = sorted(set(rng.integers(first_chunk_end, size, 10).tolist()))
+    for s in splits[:2]:  # exactly after a split's iteration, and after the one before it
+        offsets += [ends[s], ends[s - 1]]
+    assert len(offsets) >= 10
+    for i, at in enumerate(offsets):
+        cut = cut_copy(full, at, tmp_path / f"cut{i}.mcap")
+        resume(cut)
+        assert_identical(cut, full)
+
+
+def test_cut_before_the_run_started_is_refused(references, tmp_path):
+    full = references["gpomdp-lqr1d"]
+    for at in (0, 5, 40, chunk_ends(full)["first"] + 20):
+        cut = cut_copy(full, at, tmp_path / "early.mcap")
+        before = cut.read_bytes()
+        with pytest.raises((ResumeError, RecordingError)) as info:
+            resume(cut)
+        assert "\n" not in str(info.value)
+        assert cut.read_bytes() == before and not (tmp_path / "early.mcap.resuming").exists()  # nothing changed
+
+
+def test_swimmer_cut_and_resume(tmp_path):
+    full = record(SWIMMER, tmp_path / "swimmer.mcap")
+    ends = chunk_ends(full)
+    for k in (2, 5):
+        cut = cut_copy(full, ends[k] + 17, tmp_path / f"s{k}.mcap")  # inside the next chunk
+        resume(cut)
+        assert_identical(cut, full)
+
+
+def test_extend_a_finished_run_equals_a_longer_run(references, tmp_path):
+    short = record(CONFIGS["gaps-lqr1d-constant"] | {"iterations": 100}, tmp_path / "short.mcap")
+    with pytest.raises(NothingToResume):
+        prepare_resume(short)
+    resume(short, iterations=220)
+    assert_identical(short, references["gaps-lqr1d-constant"])
+    with open(short, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    (entry,) = json.loads(meta["gaps.run"]["resumed_from"])
+    assert entry["resumed_at_iteration"] == 100 and entry["source_digest"].startswith("sha256:")
+    assert json.loads(meta["gaps.run"]["config_json"])["iterations"] == 220
+
+
+def test_resume_twice_and_out_leaves_the_original(references, tmp_path):
+    full = references["gaps-lqr1d-adam-retries"]
+    ends = chunk_ends(full)
+    cut = cut_copy(full, ends[40], tmp_path / "twice.mcap")
+    original = cut.read_bytes()
+    resume(cut, iterations=90, out=tmp_path / "other.mcap")  # --out: the original stays as it was
+    assert cut.read_bytes() == original
+    resume(cut, iterations=90)
+    resume(cut, iterations=200)  # and again, from the 90 iterations of the first resume
+    assert_identical(cut, full)
+    with open(cut, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert [e["resumed_at_iteration"] for e in json.loads(meta["gaps.run"]["resumed_from"])] == [41, 90]
+
+
+def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, monkeypatch):
+    full = references["gaps-lqr1d-constant"]
+    cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "fail.mcap")
+    original = cut.read_bytes()
+    calls = {"n": 0}
+    real = McapRecorder.copy_message
+
+    def failing(self, *args):
+        calls["n"] += 1
+        if calls["n"] == 300:
+            raise OSError(28, "No space left on device")
+        return real(self, *args)
+
+    monkeypatch.setattr(McapRecorder, "copy_message", failing)
+    with pytest.raises(OSError):
+        resume(cut)
+    assert cut.read_bytes() == original and not (tmp_path / "fail.mcap.resuming").exists()
+    monkeypatch.setattr(McapRecorder, "copy_message", real)
+    resume(cut)
+    assert_identical(cut, full)
+
+
+def test_refusals(references, tmp_path):
+    full = references["gaps-lqr1d-constant"]
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_bytes(b"hello")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        prepare_resume(not_mcap)
+    with pytest.raises(ResumeError, match="no such record"):
+        prepare_resume(tmp_path / "missing.mcap")
+    # A tail that does not re-check: the last complete iteration's update is altered.
+    events = [e for e in read_recording(full).events if not isinstance(e, (RunEvaluated, RunFinished))]
+    tampered = tmp_path / "tampered.mcap"
+    writer = McapRecorder(tampered, command_line=["test"])
+    for e in events:
+        if isinstance(e, IterationDone) and e.iteration > 30:
+            break
+        if isinstance(e, IterationDone) and e.iteration == 30:
+            e = dataclasses.replace(e, params_after=e.params_after + 1e-9)
+        writer.record(e)
+    writer.close()
+    before = tampered.read_bytes()
+    with pytest.raises(ResumeError, match="does not re-check"):
+        prepare_resume(tampered)
+    assert tampered.read_bytes() == before and not (tmp_path / "tampered.mcap.resuming").exists()
+    # A record that another process is writing.
+    locked = cut_copy(full, chunk_ends(full)[20], tmp_path / "locked.mcap")
+    with open(locked, "rb") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(ResumeError, match="locked"):
+            prepare_resume(locked)
+    # A diverged run is not continued.
+    diverged = tmp_path / "diverged.mcap"
+    rec = McapRecorder(diverged, command_line=["test"])
+    with pytest.raises(TrainingDiverged), np.errstate(all="ignore"):
+        train(Config(env="lqr1d", algo="gpomdp", iterations=200, step_size=1e6, optimizer="constant"), rec)
+    rec.close()
+    with pytest.raises(ResumeError, match="diverged"):
+        prepare_resume(diverged)
