@@ -11,6 +11,11 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -224,3 +229,111 @@ def test_refusals(references, tmp_path):
     rec.close()
     with pytest.raises(ResumeError, match="diverged"):
         prepare_resume(diverged)
+
+
+# -- real processes: kill -9, Ctrl-C, a kill during the resume itself --------------------------
+
+def _flags(config: dict) -> list[str]:
+    return [x for k, v in config.items() for x in (f"--{k.replace('_', '-')}", str(v))]
+
+
+def _cli(*args: str, **kw) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "replay.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, **kw)
+
+
+def _iterations_in(path: Path) -> int:
+    try:
+        return len(read_recording(path).iterations)
+    except RecordingError:
+        return -1
+
+
+def _kill_at(args: list[str], path: Path, when: float, sig=signal.SIGKILL) -> subprocess.CompletedProcess | None:
+    """Start `gaps ARGS`, wait until `path` exists and `when` more seconds pass, send `sig`."""
+    proc = _cli(*args)
+    deadline = time.monotonic() + 60
+    while not path.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(when)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
+
+
+LONG = {  # long enough that a kill lands in the middle of training
+    "gaps-lqr1d": dict(env="lqr1d", algo="gaps", iterations=1500, optimizer="adam", step_size=0.01,
+                       expansion_retries=1000, max_splits=10),
+    "gpomdp-lqr2d": dict(env="lqr2d", algo="gpomdp", iterations=1500),
+    "gaps-lqr2d-constant": dict(env="lqr2d", algo="gaps", iterations=1200, expansion_retries=20),
+    "gaps-minigolf": dict(env="minigolf", algo="gaps", iterations=150, batch=50, max_epoch_iterations=12,
+                          expansion_retries=5, eval_episodes=200),
+    "gpomdp-minigolf": dict(env="minigolf", algo="gpomdp", iterations=150, batch=50, eval_episodes=200),
+    "gaps-swimmer": SWIMMER | {"iterations": 30},
+}
+
+
+def _kill_and_resume_trials(name: str, moments: list[float], tmp_path: Path) -> list[int]:
+    config = LONG[name]
+    reference = record(config, tmp_path / f"{name}-ref.mcap")
+    kept = []
+    for i, when in enumerate(moments):
+        path = tmp_path / f"{name}-{i}.mcap"
+        _kill_at(["train", *_flags(config), "--out", str(path), "--no-rerun", "--quiet"], path, when)
+        kept.append(_iterations_in(path))
+        result = subprocess.run([sys.executable, "-m", "replay.cli", "resume", str(path), "--no-rerun", "--quiet"],
+                                capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        if kept[-1] < 0:  # killed before the run's start was written: resume refuses, one line
+            assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+            continue
+        assert result.returncode == 0, result.stderr
+        assert_identical(path, reference)
+    return kept
+
+
+def test_kill_9_then_gaps_resume(tmp_path):
+    kept = _kill_and_resume_trials("gaps-lqr1d", [0.6], tmp_path)
+    assert kept[0] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(LONG))
+def test_kill_9_at_ten_random_moments(name, tmp_path):
+    reference_time = time.monotonic()
+    record(LONG[name], tmp_path / "timing.mcap")
+    duration = time.monotonic() - reference_time
+    rng = np.random.default_rng(np.random.SeedSequence(len(name)))
+    kept = _kill_and_resume_trials(name, list(rng.uniform(0.0, 1.2 * duration, 10)), tmp_path)
+    assert sum(k > 0 for k in kept) >= 5, kept  # most kills land mid-run
+
+
+def test_ctrl_c_then_resume(tmp_path):
+    config = LONG["gaps-lqr1d"]
+    path = tmp_path / "int.mcap"
+    done = _kill_at(["train", *_flags(config), "--out", str(path), "--no-rerun", "--quiet"], path, 0.5, signal.SIGINT)
+    assert done.returncode == 130 and "interrupted after" in done.stderr
+    with open_run(path) as run:
+        assert run.complete and run.finished.reason == "interrupted" and 0 < run.n_iterations < 1500
+    result = subprocess.run([sys.executable, "-m", "replay.cli", "resume", str(path)], capture_output=True, text=True,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 0, result.stderr
+    assert "continuing gaps on lqr1d" in result.stderr and path.with_suffix(".rrd").exists()
+    assert_identical(path, record(config, tmp_path / "ref.mcap"))
+
+
+def test_kill_during_the_resume_then_resume_again(tmp_path):
+    config = LONG["gaps-lqr1d"] | {"iterations": 2500}
+    path = tmp_path / "cut.mcap"
+    _kill_at(["train", *_flags(config), "--out", str(path), "--no-rerun", "--quiet"], path, 0.4)
+    before = path.read_bytes()
+    n_before = _iterations_in(path)
+    assert n_before > 0
+    for when in (0.0, 0.05, 0.3, 1.0):
+        _kill_at(["resume", str(path), "--no-rerun", "--quiet"], path, when)
+        now = _iterations_in(path)
+        # Either the original, untouched, or a longer record with the same prefix.
+        assert path.read_bytes() == before or now >= n_before, (when, now, n_before)
+    subprocess.run([sys.executable, "-m", "replay.cli", "resume", str(path), "--no-rerun", "--quiet"], check=True,
+                   capture_output=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert_identical(path, record(config, tmp_path / "ref.mcap"))
