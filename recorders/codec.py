@@ -62,7 +62,7 @@ def decode_partition(msg, where: str = "partition") -> Partition:
 
 # -- events ---------------------------------------------------------------------------------
 
-def encode_run_started(e: RunStarted, record_dtype: str, format_version: int):
+def encode_run_started(e: RunStarted, record_dtype: str, format_version: int, record_batches: str = "all"):
     msg = CLASSES["RunStarted"](
         format_version=format_version,
         config_json=json.dumps(e.config.to_dict(), sort_keys=True),
@@ -79,6 +79,7 @@ def encode_run_started(e: RunStarted, record_dtype: str, format_version: int):
         initial_params=encode_array(e.initial_params),
         split_test_json=json.dumps(asdict(e.split_test), sort_keys=True),
         record_dtype=record_dtype,
+        record_batches=record_batches,
     )
     if e.partition is not None:
         msg.partition.CopyFrom(encode_partition(e.partition))
@@ -119,11 +120,11 @@ def decode_run_started(msg) -> RunStarted:
     )
 
 
-def encode_iteration(e: IterationDone, record_dtype: str) -> dict[str, object]:
-    """The four per-iteration messages, keyed by topic."""
+def encode_iteration(e: IterationDone, record_dtype: str, with_batch: bool = True) -> dict[str, object]:
+    """The per-iteration messages, keyed by topic (the batch only `with_batch`)."""
     b = e.batch
     k = e.iteration
-    return {
+    messages = {
         "/iteration/scalars": CLASSES["IterationScalars"](
             iteration=k, epoch=e.epoch, J=e.J, J_stderr=e.J_stderr, grad_norm=e.grad_norm,
             convergence_statistic=e.convergence_statistic, n_regions_before=e.n_regions_before,
@@ -146,6 +147,9 @@ def encode_iteration(e: IterationDone, record_dtype: str) -> dict[str, object]:
             ],
         ),
     }
+    if not with_batch:
+        del messages["/iteration/batch"]
+    return messages
 
 
 def decode_update(u, where: str) -> dict[str, object]:

@@ -26,7 +26,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from gaps.events import Event, IterationDone, RunStarted
 
 from . import codec
-from .schema import CLASSES, ITERATION_TOPICS, PACKAGE, TOPICS, FormatError
+from .schema import CLASSES, ITERATION_TOPICS, PACKAGE, REQUIRED_ITERATION_TOPICS, TOPICS, FormatError
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_SIZE_LIMIT = 1 << 31  # refuse records above 2 GiB instead of allocating them
@@ -243,7 +243,7 @@ def _dispatch(rec: Recording, topic: str, msg, parts, started):
     elif topic in ITERATION_TOPICS:
         slot = parts.setdefault(int(msg.iteration), {})
         slot[topic] = msg
-        if len(slot) == len(ITERATION_TOPICS):
+        if topic == "/iteration/update" and all(t in slot for t in REQUIRED_ITERATION_TOPICS):  # (the last one)
             rec.events.append(codec.decode_iteration(parts.pop(int(msg.iteration))))
     elif topic == "/split/search":
         rec.events.append(codec.decode_split_search(msg, started.split_test))

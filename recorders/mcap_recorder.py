@@ -27,6 +27,7 @@ from . import codec
 from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time
 
 RECORD_DTYPES = {"float64": "<f8", "float32": "<f4"}
+RECORD_BATCHES = ("all", "searches", "none")  # which iterations keep their batch (/iteration/batch)
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 VERSIONED_PACKAGES = ("gaps-toolkit", "numpy", "scipy", "mcap", "mcap-protobuf-support", "protobuf", "rerun-sdk")
 
@@ -71,9 +72,12 @@ class McapRecorder:
         record_dtype: str = "float64",
         compression: str = "zstd",
         command_line: list[str] | None = None,
+        record_batches: str = "all",
     ) -> None:
         if record_dtype not in RECORD_DTYPES:
             raise ValueError(f"record dtype must be one of {', '.join(RECORD_DTYPES)}; got {record_dtype!r}")
+        if record_batches not in RECORD_BATCHES:
+            raise ValueError(f"record batches must be one of {', '.join(RECORD_BATCHES)}; got {record_batches!r}")
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}; got {compression!r}")
         self.path = Path(path)
@@ -83,6 +87,8 @@ class McapRecorder:
             raise RecordingExists(f"{self.path} exists; refusing to overwrite it (use --force)") from None
         self.record_dtype = record_dtype
         self.compression = compression
+        self.record_batches = record_batches
+        self._searched = False  # a split search ran in the current iteration
         self._dtype = RECORD_DTYPES[record_dtype]
         self._command_line = list(sys.argv if command_line is None else command_line)
         # Chunks are cut by flush() once per iteration; the size limit only guards huge iterations.
@@ -127,6 +133,7 @@ class McapRecorder:
         if isinstance(event, RunStarted):
             self._run_started(event)
         elif isinstance(event, SplitSearched):
+            self._searched = True
             self._write("/split/search", codec.encode_split_search(event), event.iteration)
         elif isinstance(event, SplitApplied):
             self._pending_partition = event
@@ -142,7 +149,7 @@ class McapRecorder:
             self._writer.flush()
 
     def _run_started(self, e: RunStarted) -> None:
-        started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION)
+        started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION, self.record_batches)
         run = {
             "format_version": str(FORMAT_VERSION),
             "config_json": started.config_json,
@@ -150,6 +157,7 @@ class McapRecorder:
             "command_line": " ".join(self._command_line),
             "record_dtype": self.record_dtype,
             "compression": self.compression,
+            "record_batches": self.record_batches,
             **git_state(),
         }
         self._write_metadata(run, e.config.seed)
@@ -167,14 +175,15 @@ class McapRecorder:
 
     @classmethod
     def continuing(cls, path: str | os.PathLike, *, seed: int, record_dtype: str = "float64",
-                   compression: str = "zstd", force: bool = False) -> "McapRecorder":
+                   compression: str = "zstd", record_batches: str = "all", force: bool = False) -> "McapRecorder":
         """A recorder for a record that continues another one (`replay.resume`).
 
         The caller copies the original's messages with `copy_message` / `end_chunk`, writes the
         metadata with `write_run_metadata`, then feeds the continued run's events to `record`
         as usual (RunStarted excluded: it is among the copied messages).
         """
-        recorder = cls(path, force=force, record_dtype=record_dtype, compression=compression)
+        recorder = cls(path, force=force, record_dtype=record_dtype, compression=compression,
+                       record_batches=record_batches)
         recorder._seed = seed
         return recorder
 
@@ -202,7 +211,9 @@ class McapRecorder:
             self.iterations_written = completed_iterations
 
     def _iteration_done(self, e: IterationDone) -> None:
-        for topic, msg in codec.encode_iteration(e, self._dtype).items():
+        keep_batch = self.record_batches == "all" or (self.record_batches == "searches" and self._searched)
+        self._searched = False
+        for topic, msg in codec.encode_iteration(e, self._dtype, with_batch=keep_batch).items():
             self._write(topic, msg, e.iteration)
         if self._pending_partition is not None:
             split = self._pending_partition

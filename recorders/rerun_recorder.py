@@ -350,10 +350,11 @@ class RerunRecorder:
         self._b_epoch.append(epoch_after)
         self._b_scalars.append((e.J, e.J_stderr, e.grad_norm, e.step_size, e.convergence_statistic,
                                 float(e.n_regions_after), float(len(e.params_after))))
-        b = e.batch
-        states = b.states if b.states.dtype == np.float32 else b.states.astype(np.float32)
+        b = e.batch  # None where the record kept no samples (--record-batches)
+        states = None if b is None else b.states if b.states.dtype == np.float32 else b.states.astype(np.float32)
         axes = self._axes
-        visited = states[:, :-1][b.alive][:, axes] if not b.alive.all() else states[:, :-1, axes].reshape(-1, len(axes))
+        visited = np.zeros((0, len(axes))) if b is None else (
+            states[:, :-1][b.alive][:, axes] if not b.alive.all() else states[:, :-1, axes].reshape(-1, len(axes)))
         if len(visited):
             self._lo = np.minimum(self._lo, visited.min(axis=0))
             self._hi = np.maximum(self._hi, visited.max(axis=0))
@@ -376,7 +377,7 @@ class RerunRecorder:
         self._b_view_iter.append(k)
         self._b_view_epoch.append(epoch)
         self._view_policy(e.params_after)
-        if self.trajectories and k % self.trajectory_every == 0:
+        if self.trajectories and k % self.trajectory_every == 0 and states is not None:
             self._view_trajectories(k, epoch, states, e.batch.alive)
 
     def _range(self) -> tuple[np.ndarray, np.ndarray]:

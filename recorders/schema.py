@@ -50,6 +50,7 @@ MESSAGES: dict[str, list[tuple[str, str]]] = {
         ("discrete_actions", "uint32"), ("policy_kind", "string"), ("base_family", "string"),
         ("params_per_region", "uint32"), ("sigma", "double"), ("initial_params", "Array"),
         ("partition", "Partition"), ("split_test_json", "string"), ("record_dtype", "string"),
+        ("record_batches", "string"),
     ],
     "IterationScalars": [
         ("iteration", "uint64"), ("epoch", "uint64"), ("J", "double"), ("J_stderr", "double"),
@@ -118,6 +119,8 @@ TOPICS: dict[str, str] = {
 }
 WALL_CLOCK_TOPIC = "/run/wall_clock"  # the only topic whose content depends on the clock
 ITERATION_TOPICS = ("/iteration/scalars", "/iteration/batch", "/iteration/gradient", "/iteration/update")
+# An iteration is complete when these are recorded; /iteration/batch is optional (--record-batches).
+REQUIRED_ITERATION_TOPICS = ("/iteration/scalars", "/iteration/gradient", "/iteration/update")
 NS_PER_ITERATION = 1_000_000_000
 
 

@@ -24,7 +24,7 @@ from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import best_linear_policy, expected_return
 from gaps.train import TrainingDiverged, TrainState, train
-from recorders.mcap_recorder import McapRecorder, RecordingExists, default_recording_path
+from recorders.mcap_recorder import RECORD_BATCHES, McapRecorder, RecordingExists, default_recording_path
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.mcap_reader import RecordingError
 from recorders.rerun_view import to_rerun, view
@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", metavar="PATH", help="write the record to PATH.mcap (default: "
                      "recordings/<env>-<algo>-seed<seed>-<UTC time>.mcap under the current directory)")
     rec.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    rec.add_argument("--record-batches", choices=RECORD_BATCHES, default="all",
+                     help="which iterations keep their samples (/iteration/batch): all, searches (only where a split "
+                     "search ran: every split decision can still be re-checked from its samples; gradients, parameters "
+                     "and scalars are kept at every iteration) or none (default: all)")
     rec.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
                      help="precision of the recorded states and actions; everything else is always "
                      "float64 (default: float64, exact)")
@@ -382,6 +386,7 @@ def _train(args: argparse.Namespace) -> int:
         sinks = []
         try:
             sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
+                                      record_batches=args.record_batches,
                                       compression=args.compression, command_line=command_line))
             if not args.no_rerun:
                 rrd_path = rerun_path_for(path)

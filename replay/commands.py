@@ -113,9 +113,15 @@ def cmd_recheck(args) -> int:
         _print_json(report.as_dict())
     else:
         verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
+        if report.ok and report.unverifiable:
+            verdict = (f"every decision with samples reproduces exactly; {len(report.unverifiable)} attempts were "
+                       "recorded without their samples and could not be re-derived")
         print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
               f"{report.expansions} expansions: {verdict}")
         print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+        if report.rederived < report.iterations:
+            print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
+                  "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")
         if report.note:
             print(f"  note: {report.note}")
         for d in report.differences[:50]:

@@ -22,7 +22,7 @@ from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
 from gaps.train import expand, split_test_settings
 
-from .run import Recomputed, Run
+from .run import Recomputed, Run, recompute
 
 
 @dataclass
@@ -39,6 +39,8 @@ class Difference:
 class RecheckReport:
     path: str
     iterations: int = 0
+    rederived: int = 0  # iterations whose gradient was recomputed from the stored batch
+    unverifiable: list[int] = field(default_factory=list)  # iterations with searches but no stored batch
     searches: int = 0
     attempts: int = 0
     expansions: int = 0
@@ -52,7 +54,9 @@ class RecheckReport:
 
     def as_dict(self) -> dict:
         return {
-            "path": self.path, "ok": self.ok, "iterations": self.iterations, "searches": self.searches, "attempts": self.attempts,
+            "path": self.path, "ok": self.ok, "iterations": self.iterations, "rederived_from_samples": self.rederived,
+            "attempts_without_samples": self.unverifiable,
+            "searches": self.searches, "attempts": self.attempts,
             "expansions": self.expansions, "lemma_max_relative_error": self.lemma_max_relative_error,
             "note": self.note, "differences": [d.as_dict() for d in self.differences],
         }
@@ -104,15 +108,20 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
     previous_after = run.started.initial_params
     kept: dict[int, Recomputed] = {}
     for k in range(run.n_iterations):
-        redone = run.recompute(k)
-        it, grad = redone.iteration, redone.grad
-        if k in searched:
-            kept[k] = redone
+        it = run.iteration(k)
         found: list[str] = []
+        if it.batch is not None:  # (a record made with --record-batches searches or none keeps fewer)
+            redone = recompute(run.started, it, run.partition_at(k))
+            grad = redone.grad
+            if k in searched:
+                kept[k] = redone
+            _compare(it.grad_mean, grad.mean, "gradient.mean", found)
+            _compare(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory", found)
+            _compare(it.baseline, grad.baseline, "gradient.baseline", found)
+            report.rederived += 1
+        elif k in searched:
+            report.unverifiable.append(k)
         _compare(previous_after, it.params_before, "parameters (previous params_after vs params_before)", found)
-        _compare(it.grad_mean, grad.mean, "gradient.mean", found)
-        _compare(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory", found)
-        _compare(it.baseline, grad.baseline, "gradient.baseline", found)
         stat = test.update(it.grad_mean, it.grad_per_trajectory)
         _compare(it.convergence_statistic, stat, "convergence statistic", found)
         params = it.params_before
@@ -170,7 +179,11 @@ def recheck(run: Run) -> RecheckReport:
         report.differences.append(Difference(k, "attempt timing", what))
     for k, recorded in sorted(by_iteration.items()):
         report.attempts += 1
-        redone = recomputed.get(k) or run.recompute(k)  # (a search past a stop the walk broke at)
+        redone = recomputed.get(k)
+        if redone is None:  # a search past a stop the walk broke at, or without its batch
+            if run.iteration(k).batch is None:
+                continue
+            redone = run.recompute(k)
         found, lemma_error, expanded = check_attempt(run.started, redone, recorded, splits.get(k))
         report.lemma_max_relative_error = max(report.lemma_max_relative_error, lemma_error)
         report.expansions += expanded

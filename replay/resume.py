@@ -54,13 +54,20 @@ from gaps.train import TrainState, initial_state, new_convergence_test, new_opti
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, iter_records, open_indexed, open_mcap
 from recorders.mcap_recorder import McapRecorder, git_state
-from recorders.schema import CLASSES, FORMAT_VERSION, ITERATION_TOPICS, TOPICS, FormatError, log_time
+from recorders.schema import (
+    CLASSES,
+    FORMAT_VERSION,
+    ITERATION_TOPICS,
+    REQUIRED_ITERATION_TOPICS,
+    TOPICS,
+    FormatError,
+    log_time,
+)
 
 from .recheck import _compare, check_attempt
 from .run import rebuild_policy, recompute
 
 RESUMING_SUFFIX = ".resuming"  # the new file, beside the original, until it replaces it
-REQUIRED_TOPICS = ("/iteration/scalars", "/iteration/gradient", "/iteration/update")  # an iteration is complete
 
 
 class ResumeError(ValueError):
@@ -288,7 +295,7 @@ def _copy_and_rebuild(source: Path, dest: Path, iterations: int | None, replace_
 
     compression = _compression(source)
     recorder = McapRecorder.continuing(dest, seed=config.seed, record_dtype=record_dtype, compression=compression,
-                                       force=replace_dest)
+                                       record_batches=started_message.record_batches or "all", force=replace_dest)
     try:
         _lock(recorder.file, dest)
         state, kept = _copy(source, groups, first, started, config, recorder, notes)
@@ -318,8 +325,9 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     """Copy the start group and every complete iteration; rebuild the state at the end."""
     for topic, t, publish, data in first.messages:
         if topic == "/run/started" and config != started.config:  # --iterations raised: as a fresh run writes it
-            data = codec.encode_run_started(replace(started, config=config), _record_dtype(data),
-                                            FORMAT_VERSION).SerializeToString(deterministic=True)
+            old = _decode("/run/started", data)
+            data = codec.encode_run_started(replace(started, config=config), old.record_dtype or "<f8", FORMAT_VERSION,
+                                            old.record_batches or "all").SerializeToString(deterministic=True)
         recorder.copy_message(topic, t, publish, data)
     recorder.end_chunk(0)
     J: list[float] = []
@@ -331,7 +339,7 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     last: _Group | None = None
     k = 0
     for group in groups:
-        if group.log_time != log_time(k) or not set(REQUIRED_TOPICS) <= group.topics:
+        if group.log_time != log_time(k) or not set(REQUIRED_ITERATION_TOPICS) <= group.topics:
             break  # the incomplete last iteration, or the old run's evaluation and end
         for topic, t, publish, data in group.messages:
             recorder.copy_message(topic, t, publish, data)
@@ -353,10 +361,6 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     state = _rebuild(started, config, k, J, splits, attempts, [_decode("/iteration/gradient", g) for g in gradients])
     _check_tail(source, started, config, state, last, [_decode("/iteration/update", u) for u in updates], splits, notes)
     return state, k
-
-
-def _record_dtype(started_data: bytes) -> str:
-    return _decode("/run/started", started_data).record_dtype or "<f8"
 
 
 def _rebuild(started: RunStarted, config: Config, n: int, J: list[float], splits: list[SplitApplied],

@@ -22,7 +22,7 @@ from gaps.partition import Partition
 from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordingError, open_indexed, read_recording
-from recorders.schema import ITERATION_TOPICS, FormatError, log_time
+from recorders.schema import ITERATION_TOPICS, REQUIRED_ITERATION_TOPICS, FormatError, log_time
 
 
 @dataclass(frozen=True)
@@ -111,14 +111,14 @@ class Run:
     def _count_iterations(self) -> int:
         """Iterations present in full: the summary's counts, confirmed by reading the last ones
         (a second Ctrl-C can leave a counted but incomplete last iteration)."""
-        counts = [self._index.message_count(t) for t in ITERATION_TOPICS]
+        counts = [self._index.message_count(t) for t in REQUIRED_ITERATION_TOPICS]
         if max(counts) > 0 and min(counts) == 0:
-            missing = [t for t, c in zip(ITERATION_TOPICS, counts) if c == 0]
+            missing = [t for t, c in zip(REQUIRED_ITERATION_TOPICS, counts) if c == 0]
             raise RecordingError(f"{self.path}: topic {missing[0]} is missing; not a complete GAPS recording")
         n = min(counts)
         while n > 0:
             found = {t for t, _ in self._index.messages(ITERATION_TOPICS, log_time(n - 1), log_time(n - 1) + 1)}
-            if len(found) == len(ITERATION_TOPICS):
+            if set(REQUIRED_ITERATION_TOPICS) <= found:
                 break
             n -= 1
         return n
@@ -170,7 +170,7 @@ class Run:
         if self._index is None:
             return self._iterations[k]
         parts = {t: m for t, m in self._index.messages(ITERATION_TOPICS, log_time(k), log_time(k) + 1)}
-        if len(parts) != len(ITERATION_TOPICS):
+        if not set(REQUIRED_ITERATION_TOPICS) <= set(parts):
             raise RecordingError(f"{self.path}: iteration {k} is incomplete in the record")
         return codec.decode_iteration(parts)
 

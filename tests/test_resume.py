@@ -72,8 +72,8 @@ def assert_identical(path, reference) -> None:
             assert a == b, f"{topic} message {i} differs"
 
 
-def record(config: dict, path: Path) -> Path:
-    rec = McapRecorder(path, command_line=["test"])
+def record(config: dict, path: Path, **options) -> Path:
+    rec = McapRecorder(path, command_line=["test"], **options)
     try:
         train(Config(**config), rec)
     finally:
@@ -138,6 +138,20 @@ def test_swimmer_cut_and_resume(tmp_path):
     ends = chunk_ends(full)
     for k in (2, 5):
         cut = cut_copy(full, ends[k] + 17, tmp_path / f"s{k}.mcap")  # inside the next chunk
+        resume(cut)
+        assert_identical(cut, full)
+
+
+@pytest.mark.parametrize("mode", ["searches", "none"])
+def test_records_without_every_batch_resume_exactly(mode, tmp_path):
+    config = CONFIGS["gaps-lqr1d-constant"]
+    full = record(config, tmp_path / "full.mcap", record_batches=mode)
+    with open_run(full) as run:
+        with_batch = [k for k in range(run.n_iterations) if run.iteration(k).batch is not None]
+        assert with_batch == (sorted({s.iteration for s in run.searches()}) if mode == "searches" else [])
+    ends = chunk_ends(full)
+    for k in (100, 156):  # 156: a split; its batch is the tail's, when recorded
+        cut = cut_copy(full, ends[k], tmp_path / f"c{k}.mcap")
         resume(cut)
         assert_identical(cut, full)
 
