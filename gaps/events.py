@@ -24,22 +24,7 @@ from .config import Config
 from .partition import Partition
 from .rollout import Batch
 from .split_search import SplitSearchResult
-
-
-@dataclass(frozen=True)
-class SplitTestSettings:
-    """What the split test did, recorded with the run (see gaps.split_test)."""
-
-    alpha: float
-    candidates: int
-    min_angles: int
-    rayleigh_df: int = 2
-    ci_chi2_df: int = 1
-    ci_small_r_limit: float = 2.0 / 3.0
-    excluded: str = "trajectories with an exactly zero left or right gradient"
-    ci_fold: str = "interval clipped to [0, pi]; valid when ci_low > pi/2"
-    candidate_sampling: str = "with replacement, P(step t) ~ gamma^t over alive steps inside the region"
-    left_side: str = "s[axis] <= threshold"
+from .split_test import SplitTestSettings  # recorded with RunStarted and every search
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ block B and per-step gradient terms phi (see `gpomdp`), a threshold c on axis xi
 so children share the parent's baseline and g_left + g_right = g_parent on the samples.
 All K candidates are evaluated at once: the region's steps are sorted by (trajectory, s[xi]),
 cumulative-summed per trajectory, and one `searchsorted` finds, for every (candidate,
-trajectory) pair, how many of the trajectory's steps fall left.
+trajectory) pair, how many of the trajectory's steps fall left. The rounding scales of the
+split test's zero rule (`gaps.split_test`) ride along in the same pass, stacked after phi.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .gpomdp import GradientEstimate
 from .rollout import Batch
-from .split_test import AngleTest, angle_test, angles_between
+from .split_test import AngleTest, SplitTestSettings, angle_test, angles_between, zero_sides
 
 
 def region_steps(batch: Batch, region: int) -> np.ndarray:
@@ -51,7 +53,8 @@ def candidate_gradients(
     """Per-trajectory left/right gradients for every threshold.
 
     coordinate (N, H): s_t[xi]; in_region (N, H) bool; phi (N, H, P): per-step terms of the
-    region's parameter block; thresholds (K,). Returns left, right, each (K, N, P).
+    region's parameter block (or any per-step terms to be summed the same way, e.g. phi stacked
+    with its rounding scales); thresholds (K,). Returns left, right, each (K, N, P).
     """
     n, _, p = phi.shape
     traj, step = np.nonzero(in_region)  # row-major: grouped by trajectory
@@ -108,40 +111,45 @@ class SplitSearchResult:
 
 def evaluate_candidates(
     batch: Batch,
-    step_terms: np.ndarray,
+    grad: GradientEstimate,
     region: int,
     params_per_region: int,
     axis: int,
     candidate_steps: np.ndarray,
-    alpha: float,
-    min_angles: int,
+    settings: SplitTestSettings,
 ) -> SplitSearchResult:
-    """Phases 3-4 for given candidate states: gradients, angle test, selection by ||g_l|| + ||g_r||."""
+    """Phases 3-4 for given candidate states: gradients, split test, selection by ||g_l|| + ||g_r||."""
     thresholds = batch.states[candidate_steps[:, 0], candidate_steps[:, 1], axis]
-    return evaluate_thresholds(batch, step_terms, region, params_per_region, axis, thresholds, alpha, min_angles,
-                               candidate_steps)
+    return evaluate_thresholds(batch, grad, region, params_per_region, axis, thresholds, settings, candidate_steps)
 
 
 def evaluate_thresholds(
     batch: Batch,
-    step_terms: np.ndarray,
+    grad: GradientEstimate,
     region: int,
     params_per_region: int,
     axis: int,
     thresholds: np.ndarray,
-    alpha: float,
-    min_angles: int,
+    settings: SplitTestSettings,
     candidate_steps: np.ndarray | None = None,
 ) -> SplitSearchResult:
     """`evaluate_candidates` for arbitrary thresholds (e.g. a grid); candidate_steps -1 if not states."""
     if candidate_steps is None:
         candidate_steps = np.full((len(thresholds), 2), -1, dtype=np.int64)
     in_region = region_steps(batch, region)
-    block = slice(region * params_per_region, (region + 1) * params_per_region)
-    phi = step_terms[:, :, block]
-    left, right = candidate_gradients(batch.states[:, :-1, axis], in_region, phi, thresholds)
-    angles = angles_between(left, right)
-    test = angle_test(angles, alpha, min_angles)
+    p = params_per_region
+    block = slice(region * p, (region + 1) * p)
+    terms = grad.step_terms[:, :, block]
+    bounded = settings.zero_rule != "exact"
+    if bounded:
+        terms = np.concatenate([terms, grad.rounding_scale[:, :, block]], axis=-1)
+    left, right = candidate_gradients(batch.states[:, :-1, axis], in_region, terms, thresholds)
+    (left, scale_left), (right, scale_right) = (
+        (x[..., :p], x[..., p:] if bounded else None) for x in (left, right))
+    zero = (zero_sides(left, scale_left, settings.zero_rule, batch.n, batch.horizon)
+            | zero_sides(right, scale_right, settings.zero_rule, batch.n, batch.horizon))
+    angles = np.where(zero, np.nan, angles_between(left, right))
+    test = angle_test(angles, settings.alpha, settings.min_angles)
     mean_left, mean_right = left.mean(axis=1), right.mean(axis=1)
     norm_left = np.linalg.norm(mean_left, axis=1)
     norm_right = np.linalg.norm(mean_right, axis=1)

@@ -181,7 +181,8 @@ def train(config: Config, recorder: Recorder | None = None, start: TrainState | 
             policy = s.policy
             batch = rollout(env, policy, config.batch, config.horizon, iteration_rng(config.seed, k, ROLLOUT_STREAM))
             scores = policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)
-            grad = estimate_gradient(scores, batch.rewards, batch.alive, config.gamma, config.estimator, config.baseline)
+            grad = estimate_gradient(scores, batch.rewards, batch.alive, config.gamma, config.estimator, config.baseline,
+                                     settings.baseline_form)
             returns = batch.returns(config.gamma)
             J = float(returns.mean())
             if not (np.isfinite(J) and np.isfinite(grad.mean).all()):
@@ -305,9 +306,7 @@ def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch
         in_region = region_steps(batch, region)
         for axis in axis_order(config, epoch, policy.partition.state_dim, rng):
             steps = sample_candidates(in_region, config.gamma, config.candidates, rng)
-            result = evaluate_candidates(
-                batch, grad.step_terms, region, p, axis, steps, config.alpha, config.min_angles
-            )
+            result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
             recorder.record(SplitSearched(k, epoch, attempt, rank, float(variances[region]), result, settings))
             attempt += 1
             if result.found:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from gaps.events import (
 from gaps.partition import Partition
 from gaps.rollout import Batch
 from gaps.split_search import SplitSearchResult
-from gaps.split_test import AngleTest
+from gaps.split_test import AngleTest, legacy_settings
 
 from .schema import CLASSES, FORMAT_VERSION, FormatError, decode_array, encode_array
 
@@ -96,7 +96,10 @@ def decode_run_started(msg) -> RunStarted:
             raise ValueError("config_json is not an object")
         config = Config.from_dict(settings)
         config.validate()  # also bounds the resources a replay of it would need
-        split_test = SplitTestSettings(**json.loads(msg.split_test_json))
+        recorded_test = json.loads(msg.split_test_json)
+        if not isinstance(recorded_test, dict):
+            raise ValueError("split_test_json is not an object")
+        split_test = SplitTestSettings(**legacy_settings(recorded_test))  # older records: their convention
     except ConfigError as e:
         raise FormatError(f"run started: the recorded config is not valid here ({e}); "
                           "if it names unknown settings, the file comes from a newer gaps-toolkit") from None
@@ -212,7 +215,7 @@ def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
         grad_right=_arr(msg, "grad_right", where), chosen_angles=_arr(msg, "chosen_angles", where),
     )
     if (msg.alpha, msg.candidates_setting, msg.min_angles) != (settings.alpha, settings.candidates, settings.min_angles):
-        settings = SplitTestSettings(msg.alpha, int(msg.candidates_setting), int(msg.min_angles))
+        settings = replace(settings, alpha=msg.alpha, candidates=int(msg.candidates_setting), min_angles=int(msg.min_angles))
     return SplitSearched(int(msg.iteration), int(msg.epoch), int(msg.attempt), int(msg.region_rank),
                          msg.region_variance, result, settings)
 

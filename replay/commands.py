@@ -119,6 +119,7 @@ def cmd_recheck(args) -> int:
         print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
               f"{report.expansions} expansions: {verdict}")
         print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+        print(f"  convention: {report.convention}")
         if report.rederived < report.iterations:
             print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
                   "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")

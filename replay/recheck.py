@@ -8,11 +8,15 @@ post-split gradient are compared with the record. Expected: exact equality. The 
 attempts is re-derived too: the convergence statistic of every iteration is recomputed from
 the recorded gradients, and attempts must happen exactly where the run's rules call for one.
 Lemma 3.1 (left + right = parent, per trajectory) is checked for every candidate.
+
+Records written before issue 11 used another numerical convention (a plain weighted-mean
+baseline and the exactly-zero rule of the split test, `gaps.split_test`); the reader fills it in
+for them, the recomputation uses it, and the report says which convention the record used.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 
 import numpy as np
 
@@ -20,7 +24,7 @@ from gaps.convergence import ConvergenceTest
 from gaps.events import ListRecorder, SplitSearched
 from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
-from gaps.train import expand, split_test_settings
+from gaps.train import expand
 
 from .run import Recomputed, Run, recompute
 
@@ -45,6 +49,7 @@ class RecheckReport:
     attempts: int = 0
     expansions: int = 0
     lemma_max_relative_error: float = 0.0
+    convention: str = ""  # the record's numerical conventions (zero rule, baseline form), see gaps.split_test
     note: str = ""
     differences: list[Difference] = field(default_factory=list)
 
@@ -58,7 +63,7 @@ class RecheckReport:
             "attempts_without_samples": self.unverifiable,
             "searches": self.searches, "attempts": self.attempts,
             "expansions": self.expansions, "lemma_max_relative_error": self.lemma_max_relative_error,
-            "note": self.note, "differences": [d.as_dict() for d in self.differences],
+            "convention": self.convention, "note": self.note, "differences": [d.as_dict() for d in self.differences],
         }
 
 
@@ -162,7 +167,7 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
 
 def recheck(run: Run) -> RecheckReport:
     """Re-run every recorded expansion attempt on its stored batch and compare."""
-    report = RecheckReport(str(run.path))
+    report = RecheckReport(str(run.path), convention=run.started.split_test.convention)
     if run.metadata.get("gaps.run", {}).get("record_dtype") == "float32":
         report.note = ("this record stores states and actions in float32, so recomputed gradients differ by "
                        "rounding: exact re-checking needs a float64 record (the default)")
@@ -203,7 +208,10 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
     if not np.array_equal(regions[batch.alive], batch.regions[batch.alive]):
         found.append("stored region indices differ from the partition's")
     live = ListRecorder()
-    split = expand(policy, batch, grad, c, split_test_settings(c), it.epoch, k, p, live)  # settings: from the config
+    # The test's settings from the config, not the record; its numerical conventions (zero rule,
+    # baseline form) from the record, so that older records re-check under theirs.
+    settings = replace(started.split_test, alpha=c.alpha, candidates=c.candidates, min_angles=c.min_angles)
+    split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
     redone_searches = live.of(SplitSearched)
     if len(redone_searches) != len(recorded):
         found.append(f"{len(recorded)} searches recorded, {len(redone_searches)} recomputed")

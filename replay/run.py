@@ -59,11 +59,12 @@ def rebuild_policy(started: RunStarted, params: np.ndarray, partition: Partition
 
 def recompute(started: RunStarted, it: IterationDone, partition: Partition | None) -> Recomputed:
     """Iteration `it` as recorded, the policy that acted (under `partition`), and its gradient
-    recomputed from the stored batch with the run's estimator."""
+    recomputed from the stored batch with the run's estimator and recorded baseline form."""
     policy = rebuild_policy(started, it.params_before, partition)
     b, c = it.batch, started.config
     scores = policy.step_scores(b.states[:, :-1], b.actions, b.regions)
-    return Recomputed(it, policy, estimate_gradient(scores, b.rewards, b.alive, c.gamma, c.estimator, c.baseline))
+    grad = estimate_gradient(scores, b.rewards, b.alive, c.gamma, c.estimator, c.baseline, started.split_test.baseline_form)
+    return Recomputed(it, policy, grad)
 
 
 class Run:

@@ -8,7 +8,7 @@ decisions flip for the recorded candidates and where the chosen threshold moves.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -80,26 +80,26 @@ def whatif(
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1); got {alpha}")
     p = run.started.params_per_region
+    settings = replace(s.settings, alpha=alpha)
     in_region = region_steps(batch, region)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
     same_place = region == s.result.region and axis == s.result.axis
     if all_states:
         steps = np.argwhere(in_region).astype(np.int64)
-        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, steps, alpha, s.settings.min_angles)
+        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
         label = f"all {len(steps)} visited states in the region"
     elif grid is not None:
         x = batch.states[:, :-1, axis][in_region]
         thresholds = np.linspace(x.min(), x.max(), grid + 1)[:-1] if len(x) else np.zeros(0)
-        result = evaluate_thresholds(batch, grad.step_terms, region, p, axis, thresholds, alpha, s.settings.min_angles)
+        result = evaluate_thresholds(batch, grad, region, p, axis, thresholds, settings)
         label = f"grid of {grid} thresholds over the visited range"
     elif candidates is not None or not same_place:
         count = s.settings.candidates if candidates is None else candidates
         steps = sample_candidates(in_region, c.gamma, count, rng)
-        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, steps, alpha, s.settings.min_angles)
+        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
         label = f"{count} candidates sampled with seed {seed}"
     else:
-        result = evaluate_candidates(batch, grad.step_terms, region, p, axis, s.result.candidate_steps, alpha,
-                                     s.settings.min_angles)
+        result = evaluate_candidates(batch, grad, region, p, axis, s.result.candidate_steps, settings)
         label = "the recorded candidates"
     same = label == "the recorded candidates"
     flips = np.flatnonzero(result.test.valid != s.result.test.valid) if same else np.zeros(0, dtype=np.int64)

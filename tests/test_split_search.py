@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gaps.envs import LQR
-from gaps.gpomdp import estimate_gradient
+from gaps.gpomdp import GradientEstimate, estimate_gradient
 from gaps.partition import Partition
 from gaps.policies import GaussianMean, PiecewisePolicy
 from gaps.rollout import Batch, rollout
@@ -21,7 +21,7 @@ from gaps.split_search import (
     region_variances,
     sample_candidates,
 )
-from gaps.split_test import angle_test, angles_between
+from gaps.split_test import SplitTestSettings, angle_test, angles_between
 
 GAMMA = 0.9
 SIGMA = np.sqrt(0.1)
@@ -75,6 +75,16 @@ def _lqr_case(d: int, key: int, n_splits: int = 3, estimator="gpomdp", baseline=
 
 def _block(region: int, p: int) -> slice:
     return slice(region * p, (region + 1) * p)
+
+
+def _settings(alpha: float, min_angles: int, zero_rule: str = "rounding-bound") -> SplitTestSettings:
+    return SplitTestSettings(alpha, 50, min_angles, zero_rule=zero_rule)
+
+
+def _terms(phi: np.ndarray) -> GradientEstimate:
+    """Arbitrary step terms as an estimate (no inputs: only the exact zero rule applies)."""
+    per_trajectory = phi.sum(axis=1)
+    return GradientEstimate(per_trajectory.mean(axis=0), per_trajectory, np.zeros((1, phi.shape[2])), phi)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -223,7 +233,10 @@ def _random_batch(n, h, ds, da, m, key, ties=False):
     return batch, phi
 
 
-def _compare_with_naive(batch, phi, region, p, axis, steps, alpha, min_angles):
+def _compare_with_naive(batch, grad, region, p, axis, steps, alpha, min_angles, zero_rule="exact"):
+    """The vectorised search against loops; with zero_rule rounding-bound, the bound must not
+    swallow any genuinely non-zero side (the naive selection uses exact zeros)."""
+    phi = grad.step_terms
     in_region = region_steps(batch, region)
     block = _block(region, p)
     thr = batch.states[steps[:, 0], steps[:, 1], axis]
@@ -232,7 +245,7 @@ def _compare_with_naive(batch, phi, region, p, axis, steps, alpha, min_angles):
     scale = np.max(np.abs(nl + nr), initial=0.0)
     _assert_rel(left, nl, scale=scale)
     _assert_rel(right, nr, scale=scale)
-    result = evaluate_candidates(batch, phi, region, p, axis, steps, alpha, min_angles)
+    result = evaluate_candidates(batch, grad, region, p, axis, steps, _settings(alpha, min_angles, zero_rule))
     valid, chosen = naive_selection(nl, nr, alpha, min_angles)
     np.testing.assert_array_equal(result.test.valid, valid)
     assert result.chosen == chosen
@@ -250,7 +263,7 @@ def test_vectorised_search_equals_naive_on_random_data(ds, da, ties):
         in_region = region_steps(batch, region)
         for axis in range(ds):
             steps = sample_candidates(in_region, GAMMA, 25, rng)
-            n_valid += _compare_with_naive(batch, phi, region, da, axis, steps, alpha=0.3, min_angles=5)
+            n_valid += _compare_with_naive(batch, _terms(phi), region, da, axis, steps, alpha=0.3, min_angles=5)
     assert n_valid > 0, "no valid candidate: the comparison of selections is vacuous"
 
 
@@ -273,7 +286,8 @@ def test_vectorised_search_equals_naive_on_lqr(d):
         in_region = region_steps(batch, region)
         for axis in range(d):
             steps = sample_candidates(in_region, GAMMA, 20, rng)
-            n_valid += _compare_with_naive(batch, grad.step_terms, region, d, axis, steps, alpha=0.3, min_angles=10)
+            n_valid += _compare_with_naive(batch, grad, region, d, axis, steps, alpha=0.3, min_angles=10,
+                                           zero_rule="rounding-bound")
     assert n_valid > 0, "no valid candidate: the comparison of selections is vacuous"
 
 
@@ -342,7 +356,7 @@ def test_empty_region_gives_no_candidates_and_no_choice():
     assert steps.shape == (0, 2)
     p = 2
     phi = _rng(11).standard_normal((batch.n, batch.horizon, 3 * p))
-    result = evaluate_candidates(batch, phi, region, p, 0, steps, alpha=0.3, min_angles=2)
+    result = evaluate_candidates(batch, _terms(phi), region, p, 0, steps, _settings(0.3, 2, "exact"))
     assert result.chosen == -1 and not result.found and np.isnan(result.threshold)
     assert result.thresholds.shape == (0,) and result.candidate_steps.shape == (0, 2)
     assert result.norm_left.shape == (0,) and result.norm_right.shape == (0,)
@@ -394,7 +408,7 @@ def test_evaluate_candidates_fields(d):
     found = 0
     for axis in range(d):
         steps = sample_candidates(region_steps(batch, 0), GAMMA, 30, rng)
-        result = evaluate_candidates(batch, grad.step_terms, 0, d, axis, steps, alpha=0.3, min_angles=10)
+        result = evaluate_candidates(batch, grad, 0, d, axis, steps, _settings(0.3, 10))
         assert result.region == 0 and result.axis == axis
         np.testing.assert_array_equal(result.candidate_steps, steps)
         expected_thr = np.array([batch.states[i, t, axis] for i, t in steps])
