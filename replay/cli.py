@@ -31,6 +31,7 @@ from recorders.rerun_view import to_rerun, view
 
 from .commands import run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
+from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_seeds, plan, sweep
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -59,8 +60,10 @@ def _field_type(annotation) -> type:
     return hint
 
 
-def _add_config_flags(parser: argparse.ArgumentParser) -> None:
+def _add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
     for f in fields(Config):
+        if f.name in skip:
+            continue
         kind = _field_type(f.name)
         default = f.default if f.default is not MISSING else None
         shown = "the preset" if default is None else (f"{default:.4g}" if isinstance(default, float) else default)
@@ -73,6 +76,53 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
             metavar=None if f.metadata.get("choices") else f.name.upper(),
             help=f.metadata["help"] if "default:" in f.metadata["help"] else f"{f.metadata['help']} (default: {shown})",
         )
+
+
+def _add_record_format_flags(group) -> None:
+    group.add_argument("--record-batches", choices=RECORD_BATCHES, default="all",
+                       help="which iterations keep their samples (/iteration/batch): all, searches (only where a split "
+                       "search ran: every split decision can still be re-checked from its samples; gradients, "
+                       "parameters and scalars are kept at every iteration) or none (default: all)")
+    group.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
+                       help="precision of the recorded states and actions; everything else is always "
+                       "float64 (default: float64, exact)")
+    group.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                       help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
+
+
+def _add_sweep_parser(sub) -> None:
+    p = sub.add_parser(
+        "sweep", help="many runs at once: environments x algorithms x seeds, on local processes or Ray",
+        description="Train every (env, algo, seed) into DIR/<env>-<algo>-seed<k>.mcap and keep DIR/sweep.json up to "
+        "date (command line, every run's resolved config, status, wall time). Running it again skips complete "
+        "records, continues incomplete ones exactly (gaps resume) and refuses records made with other settings. "
+        "Every gaps train setting applies to every run; settings left unset come from each environment's preset. "
+        "Then: gaps report DIR.",
+    )
+    p.add_argument("--env", required=True, metavar="ENVS", help="comma-separated environments, e.g. lqr1d,minigolf")
+    p.add_argument("--algo", default="gaps,gpomdp", metavar="ALGOS", help="comma-separated: gaps, gpomdp "
+                   "(default: both)")
+    p.add_argument("--seeds", default="5", metavar="SEEDS", help="a count (5: seeds 0-4), a range (3-7) or a list "
+                   "(0,4,9) (default: 5)")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory of the records (created if missing); on a "
+                   "Ray cluster, storage every node sees")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="K",
+                   help=f"runs at once (default: the number of cores, {os.cpu_count()}); MuJoCo runs use one "
+                   "simulation thread each unless --threads says otherwise")
+    p.add_argument("--executor", choices=EXECUTORS, default="local", help="local: a process pool on this machine "
+                   "(default); ray: one Ray task per run, on a local Ray instance or on --ray-address")
+    p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster: auto or HOST:PORT (default: start "
+                   "a local instance)")
+    p.add_argument("--force", action="store_true", help="re-run records that exist, also those with other settings")
+    _add_sweep_recording_flags(p)
+    _add_config_flags(p.add_argument_group("settings of every run (as gaps train)"), skip=("env", "algo", "seed"))
+
+
+def _add_sweep_recording_flags(p) -> None:
+    rec = p.add_argument_group("recording")
+    _add_record_format_flags(rec)
+    rec.add_argument("--no-rerun", action="store_true", help="do not write the Rerun views (.rrd)")
+    p.add_argument("--quiet", action="store_true", help="no progress, only errors")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -90,15 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", metavar="PATH", help="write the record to PATH.mcap (default: "
                      "recordings/<env>-<algo>-seed<seed>-<UTC time>.mcap under the current directory)")
     rec.add_argument("--force", action="store_true", help="overwrite an existing recording")
-    rec.add_argument("--record-batches", choices=RECORD_BATCHES, default="all",
-                     help="which iterations keep their samples (/iteration/batch): all, searches (only where a split "
-                     "search ran: every split decision can still be re-checked from its samples; gradients, parameters "
-                     "and scalars are kept at every iteration) or none (default: all)")
-    rec.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
-                     help="precision of the recorded states and actions; everything else is always "
-                     "float64 (default: float64, exact)")
-    rec.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
-                     help="MCAP chunk compression (default: zstd; see docs/recording-format.md)")
+    _add_record_format_flags(rec)
     rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
     rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
                      "(see docs/rerun.md); the MCAP record is written either way")
@@ -118,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     resume.add_argument("--no-rerun", action="store_true", help="do not rebuild the Rerun view (.rrd) from the record")
     resume.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    _add_sweep_parser(sub)
     _add_replay_parser(sub)
     sub.add_parser("envs", help="list the environments and their presets (appendix C)",
                    description="The environments and the settings their presets fill in.")
@@ -336,6 +379,29 @@ def _resume(args: argparse.Namespace) -> int:
     return code
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    try:
+        envs, algos = parse_list(args.env, "env"), parse_list(args.algo, "algo")
+        seeds = parse_seeds(args.seeds)
+        out = Path(args.out)
+        settings = {f.name: getattr(args, f.name) for f in fields(Config) if f.name not in ("env", "algo", "seed")}
+        specs = plan(envs, algos, seeds, settings, out)
+        options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
+        result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
+                       options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
+    except SweepError as e:
+        print(f"gaps sweep: error: {e}", file=sys.stderr)
+        return 2
+    counts = {s: sum(r.status == s for r in result.runs) for s in ("done", "failed", "interrupted", "pending")}
+    print(f"gaps sweep: {counts['done']} of {len(result.runs)} runs done"
+          + "".join(f", {n} {s}" for s, n in counts.items() if n and s != "done")
+          + f" in {result.wall_s:.1f} s; status in {Path(args.out) / SWEEP_FILE}; next: gaps report {args.out}",
+          file=sys.stderr)
+    for r in result.failed:
+        print(f"  failed: {r.spec.path.name}: {r.error}", file=sys.stderr)
+    return 130 if result.interrupted else (1 if result.failed else 0)
+
+
 def _envs() -> int:
     print(f"{'env':12s} {'dS':>4s} {'dA':>4s} {'iterations':>10s} {'H':>5s} {'gamma':>6s}  {'gpomdp step':>12s}  gaps step")
     for name in ENV_NAMES:
@@ -442,6 +508,8 @@ def main(argv: list[str] | None = None) -> int:
             return _train(args)
         if args.command == "resume":
             return _resume(args)
+        if args.command == "sweep":
+            return _sweep(args)
         if args.command == "envs":
             return _envs()
         if args.command == "view":

@@ -97,6 +97,7 @@ class Run:
             events = [e for e in rec.events if isinstance(e, (RunStarted, SplitApplied, RunEvaluated, RunFinished))]
             self.n_iterations = len(rec.iterations)
             self._iterations = {e.iteration: e for e in rec.iterations}
+            self._wall_clock = rec.wall_clock
         started = [e for e in events if isinstance(e, RunStarted)]
         if not started:
             raise RecordingError(f"{self.path}: no /run/started message; not a GAPS recording")
@@ -228,9 +229,57 @@ class Run:
 
     def J(self) -> np.ndarray:
         """Batch mean return of every iteration (reads every chunk)."""
-        if self._index is None:
-            return np.array([self._iterations[k].J for k in range(self.n_iterations)])
-        return np.array([m.J for _, m in self._index.messages(("/iteration/scalars",))])
+        return self.series()["J"]
+
+    def series(self) -> dict[str, np.ndarray]:
+        """Per-iteration scalars, one array each (one pass over the record, cached): iteration,
+        epoch, J, J_stderr, grad_norm, convergence_statistic, regions and parameters (of the
+        policy that collected the batch), step_size, split (an expansion was decided there)."""
+        if getattr(self, "_series", None) is None:
+            rows, clock = [], []
+            if self._index is None:
+                rows = [self._iterations[k] for k in range(self.n_iterations)]
+                get = lambda e, name: getattr(e, name)  # noqa: E731
+                regions = [e.n_regions_before for e in rows]
+                params = [len(e.params_before) for e in rows]
+                clock = [(event, it, elapsed) for event, it, _, elapsed in self._wall_clock]
+            else:
+                for topic, m in self._index.messages(("/iteration/scalars", "/run/wall_clock")):
+                    if topic == "/run/wall_clock":
+                        clock.append((m.event, int(m.iteration), m.elapsed_s))
+                    elif m.iteration < self.n_iterations:
+                        rows.append(m)
+                get = lambda m, name: getattr(m, name)  # noqa: E731
+                regions = [m.n_regions_before for m in rows]
+                params = [m.n_params_before for m in rows]
+            split_at = set(self.expansions)
+            self._series = {
+                "iteration": np.array([int(get(r, "iteration")) for r in rows], dtype=np.int64),
+                "epoch": np.array([int(get(r, "epoch")) for r in rows], dtype=np.int64),
+                **{name: np.array([get(r, name) for r in rows], dtype=float)
+                   for name in ("J", "J_stderr", "grad_norm", "convergence_statistic", "step_size")},
+                "regions": np.array(regions, dtype=np.int64),
+                "parameters": np.array(params, dtype=np.int64),
+                "split": np.array([int(get(r, "iteration")) in split_at for r in rows], dtype=bool),
+            }
+            self._clock = clock
+        return self._series
+
+    def scalars(self):
+        """`series()` as a pandas DataFrame, one row per iteration."""
+        import pandas as pd  # noqa: PLC0415 - only this method needs pandas
+
+        return pd.DataFrame(self.series())
+
+    def wall_time(self) -> float:
+        """Seconds spent training, from /run/wall_clock (summed over the processes of a resumed run)."""
+        self.series()
+        total, last = 0.0, 0.0
+        for _, _, elapsed in self._clock:
+            if elapsed < last:  # a new process (a resume) started its own clock
+                total += last
+            last = elapsed
+        return total + last
 
     @property
     def final_J(self) -> float:

@@ -1,0 +1,629 @@
+"""Many runs at once: environments x algorithms x seeds, on local processes or a Ray cluster.
+
+A run is the unit of work and its record the unit of result: `DIR/<env>-<algo>-seed<k>.mcap`
+holds everything the report needs (`replay.report` reads only the records), and a worker
+returns only a status. `DIR/sweep.json` says what the sweep is: its command line, every run's
+resolved config, status (`pending`, `running`, `done`, `failed` with the error line,
+`interrupted`) and wall time.
+
+Running a sweep again is safe: a complete record with the same resolved config is skipped, an
+incomplete one (a crash, Ctrl-C, a preempted or killed worker) is continued exactly
+(`replay.resume`), and a record whose config differs is an error naming the file (`force`
+re-runs it). Every run goes through `run_one`, whichever the executor, so a sweep on a Ray
+cluster writes the same records as one on local processes.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import zstandard
+
+from gaps.config import Config, ConfigError
+from gaps.envs import MUJOCO_ENVS
+from gaps.events import IterationDone, ListRecorder, Tee
+from gaps.train import train
+from recorders import codec
+from recorders.mcap_reader import RecordingError
+from recorders.mcap_recorder import RECORD_DTYPES, McapRecorder
+from recorders.rerun_recorder import RerunRecorder, rerun_path_for
+from recorders.rerun_view import to_rerun
+
+from .resume import NothingToResume, ResumeError, prepare_resume
+from .run import open_run
+
+EXECUTORS = ("local", "ray")
+MAX_SEEDS = 10_000
+# Settings that cannot change what a run records (the engine is bit-identical at any thread count).
+NOT_RESULT_SETTINGS = ("threads",)
+SWEEP_FILE = "sweep.json"
+
+
+class SweepError(ValueError):
+    """A sweep that cannot start; the message is one line for the user."""
+
+
+def parse_list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",")]
+    if not text.strip() or any(not x for x in items):
+        raise SweepError(f"--{what}: a comma-separated list, e.g. lqr1d,minigolf; got {text!r}")
+    return list(dict.fromkeys(items))
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'5' -> 0..4, '3-7' -> 3..7, '0,4,9' -> those."""
+    t = text.strip()
+    try:
+        if "," in t:
+            seeds = [int(x) for x in t.split(",")]
+        elif "-" in t.lstrip("-"):
+            low, high = (int(x) for x in t.split("-", 1))
+            if high < low:
+                raise ValueError
+            seeds = list(range(low, high + 1))
+        else:
+            seeds = list(range(int(t)))
+    except ValueError:
+        raise SweepError(f"--seeds: a count (5: seeds 0-4), a range (3-7) or a list (0,4,9); got {text!r}") from None
+    if not seeds:
+        raise SweepError(f"--seeds {text}: no seeds; the number of seeds must be >= 1 (or a range 3-7, or a list 0,4,9)")
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise SweepError(f"--seeds {text}: seeds must be distinct and >= 0")
+    if len(seeds) > MAX_SEEDS:
+        raise SweepError(f"--seeds {text}: at most {MAX_SEEDS} seeds")
+    return seeds
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """How every run of the sweep is recorded (the recording flags of `gaps train`)."""
+
+    record_batches: str = "all"
+    record_dtype: str = "float64"
+    compression: str = "zstd"
+    rerun: bool = True
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    config: Config  # resolved
+    path: Path
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    def as_dict(self) -> dict:
+        c = self.config
+        return {"name": self.name, "env": c.env, "algo": c.algo, "seed": c.seed, "path": str(self.path),
+                "config": c.to_dict()}
+
+
+def plan(envs: list[str], algos: list[str], seeds: list[int], settings: dict, out: Path) -> list[RunSpec]:
+    """One resolved config per (env, algo, seed); `settings`: the other Config fields given
+    (None: the preset's). MuJoCo runs default to one simulation thread, so K workers use K cores."""
+    specs = []
+    for env in envs:
+        for algo in algos:
+            for seed in seeds:
+                values = {k: v for k, v in settings.items() if k not in ("env", "algo", "seed")}
+                if env in MUJOCO_ENVS and not values.get("threads"):
+                    values["threads"] = 1
+                try:
+                    config = Config(**{**values, "env": env, "algo": algo, "seed": seed}).resolved()
+                except ConfigError as e:
+                    raise SweepError(f"{env}, {algo}: {e}") from None
+                specs.append(RunSpec(config, out / f"{env}-{algo}-seed{seed}.mcap"))
+    return specs
+
+
+def result_settings(config: Config) -> dict:
+    d = config.to_dict()
+    for name in NOT_RESULT_SETTINGS:
+        d.pop(name, None)
+    return d
+
+
+# -- what is on disk already ------------------------------------------------------------------
+
+@dataclass
+class Existing:
+    state: str  # "missing", "done", "incomplete" or "differs"
+    detail: str = ""
+    iterations: int = 0  # complete iterations recorded
+    summary: dict = field(default_factory=dict)  # for "done": the run's status line
+
+
+def existing(spec: RunSpec) -> Existing:
+    if not spec.path.exists():
+        return Existing("missing")
+    try:
+        with open_run(spec.path) as run:
+            recorded, asked = result_settings(run.config), result_settings(spec.config)
+            differences = sorted(k for k in set(recorded) | set(asked) if recorded.get(k) != asked.get(k))
+            if differences:
+                shown = "; ".join(f"{k}: {recorded.get(k)!r} recorded, {asked.get(k)!r} asked" for k in differences[:3])
+                return Existing("differs", shown, run.n_iterations)
+            if run.complete and run.finished is not None and run.finished.reason == "iterations" \
+                    and run.n_iterations == run.config.iterations:
+                return Existing("done", iterations=run.n_iterations, summary=run_summary(run))
+            why = run.problem or (f"ended: {run.finished.reason}" if run.finished else "no end")
+            return Existing("incomplete", why, run.n_iterations)
+    except RecordingError as e:
+        return Existing("incomplete", str(e))
+
+
+def run_summary(run) -> dict:
+    """What a sweep and its report say of one record."""
+    ev = run.evaluation
+    return {
+        "iterations": run.n_iterations,
+        "final_J": ev.J if ev is not None else None,
+        "eval_episodes": ev.episodes if ev is not None else None,
+        "params": int(run.params_at(run.n_iterations).size) if run.n_iterations else int(run.started.initial_params.size),
+        "splits": len(run.splits),
+        "wall_time_s": run.wall_time(),
+    }
+
+
+# -- one run, in a worker ---------------------------------------------------------------------
+
+class StopWhenSet:
+    """Raises KeyboardInterrupt after an iteration once `event` is set: the run ends cleanly
+    (RunFinished 'interrupted', a complete record) and can be continued later."""
+
+    def __init__(self, event) -> None:
+        self.event = event
+
+    def record(self, e) -> None:
+        if self.event is not None and isinstance(e, IterationDone) and self.event.is_set():
+            raise KeyboardInterrupt
+
+    def close(self) -> None:
+        pass
+
+
+def run_one(spec: dict, options: dict, command_line: list[str], force: bool = False, stop=None) -> dict:
+    """Train (or continue) one run of a sweep into its record; returns its status line.
+
+    Runs in a worker (a local process or a Ray task). A partial record left by an earlier
+    attempt (a crash, a killed worker) is continued exactly; a complete one is left alone;
+    `force` starts afresh. The run's host and pid are in `RECORD.running` while it runs."""
+    t0 = time.monotonic()
+    config = Config.from_dict(spec["config"])
+    path = Path(spec["path"])
+    opts = RecordOptions(**options)
+    marker = path.with_name(path.name + ".running")
+    marker.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started_unix": time.time()}))
+    outcome = {"status": "failed", "error": "", "resumed": False}
+    try:
+        state = "missing" if force else existing(RunSpec(config, path)).state
+        if state == "differs":
+            raise SweepError(f"{path} holds a run with other settings")
+        if state == "incomplete":
+            try:
+                res = prepare_resume(path, command_line=command_line)
+                res.publish()
+                outcome["resumed"] = True
+                try:
+                    train(res.config, Tee(res.recorder, StopWhenSet(stop)), start=res.state)
+                finally:
+                    res.recorder.close()
+                    res.release()
+                if opts.rerun:
+                    to_rerun(path, force=True)
+            except NothingToResume:
+                pass
+            except ResumeError:  # cannot be continued (e.g. cut before the run began): start afresh
+                state = "missing"
+        if state == "missing":
+            sinks = [McapRecorder(path, force=True, record_dtype=opts.record_dtype, compression=opts.compression,
+                                  record_batches=opts.record_batches, command_line=command_line)]
+            try:
+                if opts.rerun:
+                    sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line))
+                train(config, Tee(*sinks, StopWhenSet(stop)))
+            finally:
+                for sink in sinks:
+                    sink.close()
+        with open_run(path) as run:
+            outcome.update(run_summary(run))
+            finished = run.finished.reason if run.finished else "cut short"
+        outcome["status"] = {"iterations": "done", "interrupted": "interrupted"}.get(finished, "failed")
+        if outcome["status"] == "failed":
+            outcome["error"] = f"the run ended: {finished}"
+    except KeyboardInterrupt:
+        outcome["status"] = "interrupted"
+    except Exception as e:  # a failed run is reported; the sweep goes on with the others
+        first = str(e).splitlines()[0] if str(e) else ""
+        outcome["error"] = f"{type(e).__name__}: {first}"[:500]
+        outcome["traceback"] = traceback.format_exc(limit=8)[-4000:]
+    finally:
+        marker.unlink(missing_ok=True)
+    outcome["worker_wall_s"] = time.monotonic() - t0
+    return outcome
+
+
+# -- executors ----------------------------------------------------------------------------------
+
+_WORKER_STOP = None  # the sweep's stop event, in a local worker process
+
+
+def _init_local_worker(stop) -> None:
+    global _WORKER_STOP
+    _WORKER_STOP = stop
+    # Ctrl-C reaches every process of the terminal's group; the sweep decides, and asks runs to
+    # stop after their current iteration through the event.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_local(spec: dict, options: dict, command_line: list[str], force: bool) -> dict:
+    return run_one(spec, options, command_line, force, _WORKER_STOP)
+
+
+class LocalExecutor:
+    """A pool of worker processes on this machine; nothing to install or start."""
+
+    name = "local"
+
+    def __init__(self, workers: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.stop = context.Event()
+        self.workers = workers
+        self.pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_local_worker,
+                                        initargs=(self.stop,))
+
+    def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
+        return self.pool.submit(_run_local, spec, options, command_line, force)
+
+    def wait_any(self, handles, timeout: float):
+        done, _ = wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)
+        return [(h, h.result()) for h in done]
+
+    def request_stop(self, handles) -> None:
+        self.stop.set()
+
+    def shutdown(self, now: bool = False) -> None:
+        if now:
+            for process in list(getattr(self.pool, "_processes", {}).values()):
+                process.kill()  # records stay readable up to their last complete iteration
+        self.pool.shutdown(wait=not now, cancel_futures=True)
+
+
+class RayExecutor:
+    """Each run a Ray task: a local Ray instance, or an existing cluster (`address`). On a
+    cluster the sweep's directory must be storage every node sees; it is checked first."""
+
+    name = "ray"
+
+    def __init__(self, workers: int, address: str | None, out: Path) -> None:
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # bind 127.0.0.1 when local
+        import ray  # noqa: PLC0415 - only the ray executor needs it (and it takes a while)
+
+        self.ray = ray
+        self.started_here = not ray.is_initialized()
+        try:
+            if address is None:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            elif self.started_here:
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
+        except Exception as e:  # ConnectionError, ValueError, RuntimeError, ...
+            raise SweepError(f"cannot reach a Ray cluster at {address!r}: {str(e).splitlines()[0][:200]}") from None
+        self.task = ray.remote(num_cpus=1, max_retries=3)(run_one)
+        self.workers = workers
+        self._check_storage(out)
+
+    def _check_storage(self, out: Path) -> None:
+        """Every node must be able to write the sweep's directory."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy  # noqa: PLC0415
+
+        ray = self.ray
+        probe = ray.remote(num_cpus=0)(_probe_directory)
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        checks = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                  .remote(str(out), n["NodeID"]) for n in nodes]
+        for node, problem in zip(nodes, ray.get(checks, timeout=120)):
+            if problem:
+                raise SweepError(f"Ray node {node.get('NodeManagerAddress')} cannot write {out} ({problem}); on a "
+                                 "cluster the sweep's directory must be storage every node sees")
+
+    def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
+        return self.task.remote(spec, options, command_line, force)
+
+    def wait_any(self, handles, timeout: float):
+        ready, _ = self.ray.wait(list(handles), num_returns=1, timeout=timeout)
+        out = []
+        for h in ready:
+            try:
+                out.append((h, self.ray.get(h)))
+            except Exception as e:  # the task failed past its retries, or was cancelled
+                cancelled = isinstance(e, self.ray.exceptions.TaskCancelledError)
+                out.append((h, {"status": "interrupted" if cancelled else "failed",
+                                "error": "" if cancelled else f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}))
+        return out
+
+    def request_stop(self, handles) -> None:
+        for h in handles:
+            self.ray.cancel(h)  # KeyboardInterrupt in the task: the run records its end
+
+    def shutdown(self, now: bool = False) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+
+
+def _probe_directory(out: str, node: str) -> str:
+    """'' if this node can create, read and remove a file in `out`, else what failed."""
+    probe = Path(out) / f".write-check-{node[:12]}-{os.getpid()}"
+    try:
+        probe.write_text(node)
+        ok = probe.read_text() == node
+        probe.unlink()
+        return "" if ok else "read back something else"
+    except OSError as e:
+        return f"{e.strerror or e}"
+
+
+# -- the sweep ----------------------------------------------------------------------------------
+
+@dataclass
+class RunStatus:
+    spec: RunSpec
+    status: str = "pending"
+    error: str = ""
+    summary: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {**self.spec.as_dict(), "status": self.status, "error": self.error, **self.summary}
+
+
+class SweepFile:
+    """DIR/sweep.json, rewritten atomically at every change."""
+
+    def __init__(self, out: Path, command_line: list[str], executor: str, workers: int, options: RecordOptions) -> None:
+        self.path = out / SWEEP_FILE
+        self.head = {"command_line": " ".join(command_line), "created_unix": time.time(), "executor": executor,
+                     "workers": workers, "record_options": asdict(options)}
+
+    def write(self, runs: list[RunStatus]) -> None:
+        doc = {**self.head, "updated_unix": time.time(), "runs": [r.as_dict() for r in runs],
+               "counts": {s: sum(r.status == s for r in runs)
+                          for s in ("done", "running", "pending", "failed", "interrupted")}}
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".sweep-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=1, allow_nan=False, default=_json_default)
+        os.replace(tmp, self.path)
+
+
+def _json_default(x):
+    return None
+
+
+def _finite(x):
+    return x if isinstance(x, (int, float)) and x == x and abs(x) != float("inf") else None
+
+
+class Progress:
+    """One overall bar (runs done / total, ETA) and one line per finished run, on `stream`."""
+
+    def __init__(self, total: int, already: int, workers: int, stream=sys.stderr, quiet: bool = False) -> None:
+        self.total, self.done, self.workers, self.stream, self.quiet = total, already, workers, stream, quiet
+        self.finished_here = 0
+        self.start = time.monotonic()
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self._last_bar = 0.0
+
+    def _print(self, text: str, end: str = "\n") -> None:
+        if not self.quiet:
+            print(text, file=self.stream, end=end, flush=True)
+
+    def run_finished(self, r: RunStatus) -> None:
+        self.done += 1
+        self.finished_here += 1
+        c, s = r.spec.config, r.summary
+        if r.status == "done":
+            J = _finite(s.get("final_J"))
+            what = (f"J {J:.5g} ({s.get('eval_episodes')} episodes)" if J is not None else "J not evaluated") + \
+                   f", {s.get('params')} parameters, {s.get('splits')} splits, {s.get('wall_time_s') or 0:.1f} s"
+        else:
+            what = r.error or "(no message)"
+        if self.tty:
+            self._print("\r\033[K", end="")
+        self._print(f"  [{self.done}/{self.total}] {c.env} {c.algo} seed {c.seed}: {r.status}: {what}")
+        self.bar(running=None, force=self.tty)
+
+    def bar(self, running: int | None, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_bar < (1.0 if self.tty else 60.0):
+            return
+        self._last_bar = now
+        elapsed = now - self.start
+        left = self.total - self.done
+        eta = elapsed / self.finished_here * left if self.finished_here else None
+        width = 24
+        filled = int(width * self.done / max(self.total, 1))
+        text = (f"sweep [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} runs"
+                + (f", {running} running" if running else "") + f", {_duration(elapsed)} elapsed"
+                + (f", ETA {_duration(eta)}" if eta is not None and left else ""))
+        if self.tty:
+            self._print("\r\033[K" + text, end="")
+        else:
+            self._print(text)
+
+    def close(self) -> None:
+        if self.tty:
+            self._print("")
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else (
+        f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
+
+
+def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: RecordOptions, scratch: Path) -> dict:
+    """Bytes each (env, algo) is expected to write: one iteration recorded for real (in
+    `scratch`), times the iterations still to run. With --record-batches searches the batch
+    counts at most once per convergence window (an attempt needs a window of its epoch)."""
+    per: dict[tuple[str, str], tuple[int, int]] = {}
+    for spec in specs:
+        key = (spec.config.env, spec.config.algo)
+        if key in per or remaining.get(spec.name, 0) == 0:
+            continue
+        probe = scratch / f".estimate-{key[0]}-{key[1]}.mcap"
+        events = ListRecorder()
+        rec = McapRecorder(probe, force=True, record_dtype=options.record_dtype, compression=options.compression)
+        try:
+            train(Config(**{**spec.config.to_dict(), "iterations": 1, "eval_episodes": 0}), Tee(rec, events))
+        finally:
+            rec.close()
+        total = probe.stat().st_size
+        probe.unlink()
+        (it,) = events.of(IterationDone)
+        message = codec.encode_iteration(it, RECORD_DTYPES[options.record_dtype])["/iteration/batch"]
+        batch = len(zstandard.ZstdCompressor().compress(message.SerializeToString())) if options.compression != "none" \
+            else message.ByteSize()
+        per[key] = (total, batch)
+    out = {}
+    for spec in specs:
+        n = remaining.get(spec.name, 0)
+        if n == 0:
+            continue
+        total, batch = per[(spec.config.env, spec.config.algo)]
+        if options.record_batches == "all":
+            size = total * n
+        else:
+            with_batch = n / spec.config.convergence_window if options.record_batches == "searches" else 0
+            size = (total - batch) * n + batch * with_batch
+        out[spec.name] = int(size)
+    return out
+
+
+@dataclass
+class SweepResult:
+    runs: list[RunStatus]
+    interrupted: bool
+    wall_s: float
+
+    @property
+    def failed(self) -> list[RunStatus]:
+        return [r for r in self.runs if r.status == "failed"]
+
+
+def sweep(
+    specs: list[RunSpec],
+    out: Path,
+    *,
+    workers: int,
+    executor: str = "local",
+    ray_address: str | None = None,
+    options: RecordOptions = RecordOptions(),
+    force: bool = False,
+    command_line: list[str] | None = None,
+    stream=sys.stderr,
+    quiet: bool = False,
+) -> SweepResult:
+    """Run every spec not already complete in `out`; see the module docstring."""
+    command_line = command_line or ["gaps", "sweep"]
+    if workers < 1:
+        raise SweepError(f"--workers must be >= 1; got {workers}")
+    if executor not in EXECUTORS:
+        raise SweepError(f"--executor must be one of {', '.join(EXECUTORS)}; got {executor!r}")
+    _check_directory(out)
+    runs = [RunStatus(s) for s in specs]
+    remaining = {}
+    for r in runs:
+        found = existing(r.spec)
+        if found.state == "differs" and not force:
+            raise SweepError(f"{r.spec.path} exists with other settings ({found.detail}); refusing to overwrite it "
+                             "(--force re-runs it, or use another --out)")
+        if found.state == "done" and not force:
+            r.status, r.summary = "done", found.summary
+        else:
+            left = r.spec.config.iterations - (0 if force or found.state == "differs" else found.iterations)
+            remaining[r.spec.name] = max(left, 0)
+    todo = [r for r in runs if r.status != "done"]
+    if todo:
+        sizes = projected_bytes([r.spec for r in todo], remaining, options, out)
+        need, free = sum(sizes.values()), shutil.disk_usage(out).free
+        _say(stream, quiet, f"gaps sweep: {len(runs)} runs ({len(runs) - len(todo)} already complete), "
+             f"{executor} executor, {workers} workers; projected record size {need / 1e9:.2f} GB "
+             f"({free / 1e9:.1f} GB free in {out})")
+        if need > 0.95 * free:
+            raise SweepError(f"the records would need about {need / 1e9:.1f} GB and {out} has {free / 1e9:.1f} GB free; "
+                             "--record-batches searches keeps the samples only where a split search ran")
+    sweep_file = SweepFile(out, command_line, executor, workers, options)
+    sweep_file.write(runs)
+    progress = Progress(len(runs), len(runs) - len(todo), workers, stream, quiet)
+    t0 = time.monotonic()
+    interrupted = False
+    if todo:
+        pool = LocalExecutor(workers) if executor == "local" else RayExecutor(workers, ray_address, out)
+        try:
+            interrupted = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
+        finally:
+            pool.shutdown(now=interrupted == "now")
+    progress.close()
+    sweep_file.write(runs)
+    return SweepResult(runs, bool(interrupted), time.monotonic() - t0)
+
+
+def _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress):
+    queue = list(todo)
+    running: dict = {}
+    stopping = False
+    opts = asdict(options)
+    while queue or running:
+        try:
+            while queue and len(running) < pool.workers and not stopping:
+                r = queue.pop(0)
+                r.status = "running"
+                running[pool.submit(r.spec.as_dict(), opts, command_line, force)] = r
+                sweep_file.write(runs)
+            for handle, outcome in pool.wait_any(list(running), timeout=1.0):
+                r = running.pop(handle)
+                r.status, r.error = outcome.get("status", "failed"), outcome.get("error", "")
+                r.summary = {k: outcome[k] for k in ("iterations", "final_J", "eval_episodes", "params", "splits",
+                                                     "wall_time_s", "resumed") if k in outcome}
+                progress.run_finished(r)
+                sweep_file.write(runs)
+            progress.bar(len(running))
+        except KeyboardInterrupt:
+            if stopping:  # a second Ctrl-C: stop now (records stay readable and resumable)
+                for r in running.values():
+                    r.status, r.error = "interrupted", "stopped at once by a second Ctrl-C"
+                sweep_file.write(runs)
+                return "now"
+            stopping = True
+            _say(progress.stream, False, "\ngaps sweep: stopping: the running runs finish their current iteration "
+                 "(Ctrl-C again to stop at once); the rest stay pending")
+            pool.request_stop(list(running))
+    return stopping
+
+
+def _check_directory(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"{out} is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-check-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise SweepError(f"cannot write in {out}: {e.strerror or e}") from None
+
+
+def _say(stream, quiet: bool, text: str) -> None:
+    if not quiet:
+        print(text, file=stream, flush=True)
