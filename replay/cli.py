@@ -31,6 +31,8 @@ from recorders.rerun_view import to_rerun, view
 
 from .commands import run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
+from .report import ENV_ORDER as TABLE1_ENVS
+from .report import report
 from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_seeds, plan, sweep
 
 DESCRIPTION = """\
@@ -118,6 +120,25 @@ def _add_sweep_parser(sub) -> None:
     _add_config_flags(p.add_argument_group("settings of every run (as gaps train)"), skip=("env", "algo", "seed"))
 
 
+def _add_reproduce_parser(sub) -> None:
+    p = sub.add_parser(
+        "reproduce", help="reproduce a result of the paper: table1",
+        description="gaps reproduce table1: gaps sweep over the paper's Table 1 (LQR 1-D, LQR 2-D, Minigolf, "
+        "Swimmer, HalfCheetah, Ant x GAPS, GPOMDP, with the presets of appendix C), then gaps report --paper. "
+        "Safe to run again: finished runs are kept, interrupted ones continued.",
+    )
+    p.add_argument("what", choices=("table1",), metavar="table1")
+    p.add_argument("--envs", default=",".join(TABLE1_ENVS), metavar="ENVS",
+                   help=f"a subset of the table's environments (default: all: {','.join(TABLE1_ENVS)})")
+    p.add_argument("--seeds", default="5", metavar="SEEDS", help="a count, range or list (default: 5)")
+    p.add_argument("--out", default="recordings/table1", metavar="DIR", help="default: recordings/table1")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="K", help="runs at once "
+                   "(default: the number of cores)")
+    p.add_argument("--executor", choices=EXECUTORS, default="local", help="local (default) or ray")
+    p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (default: a local instance)")
+    _add_sweep_recording_flags(p)
+
+
 def _add_sweep_recording_flags(p) -> None:
     rec = p.add_argument_group("recording")
     _add_record_format_flags(rec)
@@ -161,6 +182,17 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--no-rerun", action="store_true", help="do not rebuild the Rerun view (.rrd) from the record")
     resume.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     _add_sweep_parser(sub)
+    rep = sub.add_parser(
+        "report", help="a report of every record under DIR: table, CSV, JSON, figures (reads records only)",
+        description="Read every record (*.mcap) under DIR - no training, no simulation - and write DIR/report.md, "
+        "report.csv, report.json and figures/*.png: per (env, algo) the seeds, the final J (each run's recorded "
+        "evaluation) with a 95% t-interval over seeds, the batch J of the last 10 iterations, parameters, splits, "
+        "iterations and wall time; learning curves, final partitions and final J per seed. A record that cannot be "
+        "read is named and left out.",
+    )
+    rep.add_argument("dir", metavar="DIR")
+    rep.add_argument("--paper", action="store_true", help="put the paper's Table 1 value and d beside each row")
+    _add_reproduce_parser(sub)
     _add_replay_parser(sub)
     sub.add_parser("envs", help="list the environments and their presets (appendix C)",
                    description="The environments and the settings their presets fill in.")
@@ -229,6 +261,13 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("-o", "--out", metavar="OUT.rrd", help="default: RUN.rrd next to RUN.mcap")
     p.add_argument("--force", action="store_true", help="overwrite an existing OUT.rrd")
+    p = command("export", "one row per iteration (iteration, epoch, J, J_stderr, grad_norm, convergence_statistic, "
+                "regions, parameters, step_size, split) to a CSV or Parquet file, for pandas & co")
+    p.add_argument("run", metavar="RUN.mcap")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--csv", metavar="FILE", help="write CSV")
+    g.add_argument("--parquet", metavar="FILE", help="write Parquet (pyarrow)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
     p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
     p.add_argument("a", metavar="A.mcap")
     p.add_argument("b", metavar="B.mcap")
@@ -402,6 +441,45 @@ def _sweep(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else (1 if result.failed else 0)
 
 
+def _report(args: argparse.Namespace) -> int:
+    try:
+        result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
+    except ValueError as e:
+        print(f"gaps report: error: {e}", file=sys.stderr)
+        return 2
+    for path, why in result.unreadable:
+        print(f"gaps report: left out {path}: {why}", file=sys.stderr)
+    folder = Path(args.dir)
+    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {folder / 'report.md'}, "
+          f"{folder / 'report.csv'}, {folder / 'report.json'}, {len(result.figures)} figures in {folder / 'figures'}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    try:
+        envs = parse_list(args.envs, "envs")
+        unknown = [e for e in envs if e not in TABLE1_ENVS]
+        if unknown:
+            raise SweepError(f"--envs: {', '.join(unknown)} not in Table 1 ({', '.join(TABLE1_ENVS)})")
+        out = Path(args.out)
+        specs = plan(envs, ["gaps", "gpomdp"], parse_seeds(args.seeds), {}, out)
+        options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
+        result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
+                       options=options, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
+    except SweepError as e:
+        print(f"gaps reproduce: error: {e}", file=sys.stderr)
+        return 2
+    if result.interrupted:
+        print(f"gaps reproduce: interrupted; run the same command again to continue ({out / SWEEP_FILE})",
+              file=sys.stderr)
+        return 130
+    for r in result.failed:
+        print(f"  failed: {r.spec.path.name}: {r.error}", file=sys.stderr)
+    args.dir, args.paper = str(out), True
+    code = _report(args)
+    return code if not result.failed else 1
+
+
 def _envs() -> int:
     print(f"{'env':12s} {'dS':>4s} {'dA':>4s} {'iterations':>10s} {'H':>5s} {'gamma':>6s}  {'gpomdp step':>12s}  gaps step")
     for name in ENV_NAMES:
@@ -510,6 +588,10 @@ def main(argv: list[str] | None = None) -> int:
             return _resume(args)
         if args.command == "sweep":
             return _sweep(args)
+        if args.command == "report":
+            return _report(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         if args.command == "envs":
             return _envs()
         if args.command == "view":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -176,6 +177,23 @@ def cmd_evaluate(args) -> int:
     return 0 if ev.matches_record is not False else 1
 
 
+def cmd_export(args) -> int:
+    target = Path(args.csv or args.parquet)
+    if target.exists() and not args.force:
+        raise FileExistsError(f"{target} exists; refusing to overwrite it (use --force)")
+    with open_run(args.run) as run:
+        table = run.scalars()
+    if args.csv:
+        table.to_csv(target, index=False)
+    else:
+        table.to_parquet(target, index=False)
+    if not args.json:
+        print(f"wrote {target}: {len(table)} iterations x {len(table.columns)} columns")
+    else:
+        _print_json({"path": str(target), "rows": len(table), "columns": list(table.columns)})
+    return 0
+
+
 def cmd_diff(args) -> int:
     result = diff(args.a, args.b)
     if args.json:
@@ -199,7 +217,7 @@ def cmd_to_rerun(args) -> int:
 COMMANDS = {
     "to-rerun": cmd_to_rerun,
     "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
-    "evaluate": cmd_evaluate, "diff": cmd_diff,
+    "evaluate": cmd_evaluate, "diff": cmd_diff, "export": cmd_export,
 }
 
 

@@ -1,0 +1,477 @@
+"""A report of many runs computed only from their records: no training, no simulation.
+
+`report(folder)` reads every `*.mcap` under `folder` and writes `report.md`, `report.csv`,
+`report.json` and `figures/*.png` there. Per (env, algo): the number of seeds; the final J as
+the mean over seeds of each run's **recorded evaluation** (`/run/evaluation`: the final policy on
+fresh episodes) with a 95% t-interval over seeds; the same for the batch-mean J of the last 10
+iterations; parameters, splits, iterations and wall time per run; on LQR the exact J of the best
+linear policy; with `paper=True`, the paper's Table 1 value and d beside each row. A record that
+cannot be read is named in the report and left out; the others are reported.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaps.envs import make_env
+from gaps.lqr_exact import best_linear_policy
+from recorders.mcap_reader import RecordingError
+
+from .run import open_run
+
+LAST = 10  # the batch-mean J of the last LAST iterations
+
+# The paper's Table 1 (mean return and 95% CI over its runs; d = number of policy parameters),
+# from ../shared/paper/gaps-paper.txt, section 6 (as gathered in ../shared/REFERENCE.md).
+PAPER_SOURCE = "the GAPS paper, Table 1 (section 6)"
+PAPER_TABLE1 = {
+    ("lqr1d", "gpomdp"): (1, -16.8, (-16.97, -16.74)),
+    ("lqr2d", "gpomdp"): (4, -35.1, (-35.35, -34.68)),
+    ("minigolf", "gpomdp"): (1, -73.16, (-74.73, -71.59)),
+    ("swimmer", "gpomdp"): (16, 24.2, (23.59, 24.80)),
+    ("halfcheetah", "gpomdp"): (102, 176.58, (153.06, 200.09)),
+    ("ant", "gpomdp"): (216, 331.5, (315.42, 347.57)),
+    ("lqr1d", "gaps"): (10, -15.3, (-15.76, -15.07)),
+    ("lqr2d", "gaps"): (14, -41.0, (-44.22, -37.81)),
+    ("minigolf", "gaps"): (6, -6.2, (-7.45, -4.98)),
+    ("swimmer", "gaps"): (4, 27.26, (26.63, 27.88)),
+    ("halfcheetah", "gaps"): (12, 98.46, (97.86, 99.05)),
+    ("ant", "gaps"): (16, 134.58, (116.07, 152.68)),
+}
+STATE_RANGES_1D = {"lqr1d": (-5.0, 5.0), "minigolf": (0.0, 20.0)}  # where the start states are drawn
+ENV_ORDER = ("lqr1d", "lqr2d", "minigolf", "swimmer", "halfcheetah", "ant")
+ALGO_COLORS = {"gaps": "tab:red", "gpomdp": "tab:blue"}
+CSV_COLUMNS = (
+    "env", "algo", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
+    "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
+    "iterations_mean", "wall_time_mean_s", "eval_episodes", "J_star_exact", "paper_J", "paper_J_ci_low",
+    "paper_J_ci_high", "paper_d",
+)
+
+
+@dataclass
+class RunRecord:
+    """The numbers of one record that the report uses."""
+
+    path: str
+    env: str
+    algo: str
+    seed: int
+    iterations: int
+    iterations_configured: int
+    complete: bool
+    finished: str | None
+    final_J: float | None  # recorded evaluation
+    final_J_stderr: float | None
+    eval_episodes: int | None
+    J_last10: float
+    params: int
+    splits: int
+    split_iterations: list[int]
+    wall_time_s: float
+    config: dict
+    curve: list[float] = field(repr=False)  # batch-mean J per iteration
+    policy: dict = field(repr=False)  # the final policy: {"low", "high", "theta"} (piecewise) or {"K"}
+    git_commit: str = ""
+    versions: dict = field(default_factory=dict)
+
+    def for_json(self) -> dict:
+        d = asdict(self)
+        d.pop("policy")
+        return d
+
+
+def read_run(path: Path) -> RunRecord:
+    with open_run(path) as run:
+        c = run.config
+        series = run.series()
+        n = run.n_iterations
+        policy = run.policy_at(iteration=n)
+        if run.started.policy_kind == "linear":
+            shape = {"K": policy.K.tolist()}
+        else:
+            low, high = policy.partition.boxes()
+            shape = {"low": low.tolist(), "high": high.tolist(), "theta": policy.theta.tolist()}
+        ev = run.evaluation
+        meta = run.metadata.get("gaps.run", {})
+        return RunRecord(
+            path=str(path), env=c.env, algo=c.algo, seed=c.seed, iterations=n, iterations_configured=c.iterations,
+            complete=run.complete, finished=run.finished.reason if run.finished else None,
+            final_J=ev.J if ev is not None else None, final_J_stderr=ev.J_stderr if ev is not None else None,
+            eval_episodes=ev.episodes if ev is not None else None,
+            J_last10=float(series["J"][-LAST:].mean()) if n else float("nan"),
+            params=int(policy.n_params), splits=len(run.splits), split_iterations=run.expansions,
+            wall_time_s=run.wall_time(), config=c.to_dict(), curve=series["J"].tolist(), policy=shape,
+            git_commit=meta.get("git_commit", ""), versions=run.metadata.get("gaps.versions", {}),
+        )
+
+
+def t_interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% t-interval over seeds (NaN bounds for fewer than 2 values)."""
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(x.mean())
+    if len(x) < 2:
+        return mean, math.nan, math.nan
+    from scipy.stats import t  # noqa: PLC0415 - the report alone needs it; training never imports scipy.stats
+
+    half = float(t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+    return mean, mean - half, mean + half
+
+
+def exact_best_linear(env: str, config: dict) -> float | None:
+    if not env.startswith("lqr"):
+        return None
+    _, best = best_linear_policy(make_env(env), config["sigma"], config["horizon"], config["gamma"])
+    return float(best)
+
+
+@dataclass
+class Report:
+    folder: Path
+    runs: list[RunRecord]
+    rows: list[dict]
+    unreadable: list[tuple[str, str]]  # (path, why)
+    incomplete: list[str]
+    figures: list[str]
+    paper: bool
+
+
+def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
+    runs, unreadable = [], []
+    for path in sorted(folder.rglob("*.mcap")):
+        try:
+            runs.append(read_run(path))
+        except (RecordingError, ValueError, IndexError, OSError) as e:
+            unreadable.append((str(path), str(e).splitlines()[0] if str(e) else type(e).__name__))
+    return runs, unreadable
+
+
+def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
+    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
+    for r in runs:
+        groups[(r.env, r.algo)].append(r)
+    order = {e: i for i, e in enumerate(ENV_ORDER)}
+    rows = []
+    for (env, algo), group in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0])):
+        J, low, high = t_interval([r.final_J for r in group])
+        L, L_low, L_high = t_interval([r.J_last10 for r in group])
+        params, splits = [r.params for r in group], [r.splits for r in group]
+        row = {
+            "env": env, "algo": algo, "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
+            "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
+            "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,
+            "params_min": min(params), "params_max": max(params), "splits_min": min(splits), "splits_max": max(splits),
+            "iterations_mean": float(np.mean([r.iterations for r in group])),
+            "wall_time_mean_s": float(np.mean([r.wall_time_s for r in group])),
+            "eval_episodes": sorted({r.eval_episodes for r in group if r.eval_episodes is not None}),
+            "J_star_exact": exact_best_linear(env, group[0].config),
+            "paper_J": None, "paper_J_ci_low": None, "paper_J_ci_high": None, "paper_d": None,
+        }
+        if paper and (env, algo) in PAPER_TABLE1:
+            d, pj, (pl, ph) = PAPER_TABLE1[(env, algo)]
+            row.update(paper_J=pj, paper_J_ci_low=pl, paper_J_ci_high=ph, paper_d=d)
+        row["seed_list"] = sorted(r.seed for r in group)
+        rows.append(row)
+    return rows
+
+
+def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "") -> Report:
+    """Read every record under `folder` and write the report files there. Raises ValueError
+    when there is nothing to report (no readable record)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder} is not a directory")
+    runs, unreadable = collect(folder)
+    if not runs:
+        why = f"; unreadable: {unreadable[0][0]}: {unreadable[0][1]}" if unreadable else ""
+        raise ValueError(f"no readable GAPS record (*.mcap) under {folder}{why}")
+    rows = summarize(runs, paper)
+    incomplete = [r.path for r in runs if not (r.complete and r.finished == "iterations"
+                                                 and r.iterations == r.iterations_configured)]
+    figures = draw_figures(folder, runs, rows, paper)
+    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper)
+    _write_csv(folder / "report.csv", rows)
+    _write_json(folder / "report.json", result, command_line)
+    (folder / "report.md").write_text(markdown(result, command_line))
+    return result
+
+
+def _clean(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(CSV_COLUMNS)
+        for row in rows:
+            values = []
+            for name in CSV_COLUMNS:
+                v = row.get(name)
+                if isinstance(v, list):
+                    v = " ".join(str(x) for x in v)
+                values.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+            writer.writerow(values)
+
+
+def _write_json(path: Path, r: Report, command_line: str) -> None:
+    doc = {"command_line": command_line, "paper_source": PAPER_SOURCE if r.paper else None,
+           "rows": r.rows, "runs": [x.for_json() for x in r.runs],
+           "unreadable": [{"path": p, "why": w} for p, w in r.unreadable], "incomplete": r.incomplete,
+           "figures": r.figures}
+    path.write_text(json.dumps(_clean(doc), indent=1, allow_nan=False))
+
+
+def _fmt(x, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}g}"
+
+
+def _interval(low, high) -> str:
+    return "—" if low is None or not math.isfinite(low) else f"[{_fmt(low)}, {_fmt(high)}]"
+
+
+def markdown(r: Report, command_line: str) -> str:
+    lines = [f"# Report: {r.folder}", ""]
+    if command_line:
+        lines += [f"Made by `{command_line}` from the records alone (no training, no simulation).", ""]
+    lines += [
+        f"Final J: mean over seeds of each run's recorded evaluation (`/run/evaluation`: the final policy on fresh "
+        f"episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed). Batch J: the mean "
+        f"over seeds of the batch-mean return of each run's last {LAST} iterations. d: parameters of the final "
+        f"policy (mean, min-max over seeds).", "",
+    ]
+    head = "| env | algo | seeds | final J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
+    sep = "|---|---|---|---|---|---|---|---|---|---|"
+    if r.paper:
+        head += " paper J | paper 95% CI | paper d |"
+        sep += "---|---|---|"
+    if any(row["J_star_exact"] is not None for row in r.rows):
+        head += " exact best linear J* |"
+        sep += "---|"
+    lines += [head, sep]
+    for row in r.rows:
+        d = (f"{_fmt(row['params_mean'], 3)} ({row['params_min']}-{row['params_max']})"
+             if row["params_min"] != row["params_max"] else str(row["params_min"]))
+        splits = (f"{_fmt(row['splits_mean'], 3)} ({row['splits_min']}-{row['splits_max']})"
+                  if row["splits_min"] != row["splits_max"] else str(row["splits_min"]))
+        line = (f"| {row['env']} | {row['algo']} | {row['seeds']} | {_fmt(row['J_mean'])} | "
+                f"{_interval(row['J_ci_low'], row['J_ci_high'])} | {_fmt(row['J_last10_mean'])} | {d} | {splits} | "
+                f"{_fmt(row['iterations_mean'], 5)} | {_duration(row['wall_time_mean_s'])} |")
+        if r.paper:
+            line += (f" {_fmt(row['paper_J'])} | {_interval(row['paper_J_ci_low'], row['paper_J_ci_high'])} | "
+                     f"{row['paper_d'] if row['paper_d'] is not None else '—'} |")
+        if any(x["J_star_exact"] is not None for x in r.rows):
+            line += f" {_fmt(row['J_star_exact'])} |"
+        lines.append(line)
+    if r.paper:
+        lines += ["", f"Paper values: {PAPER_SOURCE}."]
+    lines += ["", "## Runs", "", "| record | seed | final J (episodes) | batch J | d | splits at | iterations | wall time |",
+              "|---|---|---|---|---|---|---|---|"]
+    for x in sorted(r.runs, key=lambda x: (x.env, x.algo, x.seed)):
+        ev = f"{_fmt(x.final_J)} ± {_fmt(1.96 * x.final_J_stderr, 2)} ({x.eval_episodes})" if x.final_J is not None else "—"
+        at = ", ".join(map(str, x.split_iterations[:12])) + (" …" if len(x.split_iterations) > 12 else "")
+        lines.append(f"| {Path(x.path).name} | {x.seed} | {ev} | {_fmt(x.J_last10)} | {x.params} | {at or '—'} | "
+                     f"{x.iterations}/{x.iterations_configured} | {_duration(x.wall_time_s)} |")
+    if r.figures:
+        lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in r.figures]
+    notes = []
+    for path, why in r.unreadable:
+        notes.append(f"- **Unreadable, left out:** `{path}`: {why}")
+    for path in r.incomplete:
+        notes.append(f"- **Incomplete run** (cut short or not finished; reported with what it has): `{path}`")
+    missing_eval = [x.path for x in r.runs if x.final_J is None]
+    for path in missing_eval:
+        notes.append(f"- No recorded evaluation (the final J is missing from the table for it): `{path}`")
+    if notes:
+        lines += ["", "## Notes", ""] + notes
+    commits = sorted({(x.git_commit or "unknown") for x in r.runs})
+    versions = sorted({json.dumps(x.versions, sort_keys=True) for x in r.runs})
+    lines += ["", "## Provenance", "",
+              f"- Records made by gaps-toolkit at commit(s) {', '.join(f'`{c[:12]}`' for c in commits)}.",
+              *[f"- Versions: {', '.join(f'{k} {v}' for k, v in json.loads(v).items())}" for v in versions[:3]],
+              f"- Report made on {platform.node() or 'this machine'}: {platform.platform()}, "
+              f"{os.cpu_count()} cores, Python {platform.python_version()}."]
+    return "\n".join(lines) + "\n"
+
+
+def _duration(seconds) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "—"
+    if seconds >= 3600:
+        return f"{seconds / 3600:.2f} h"
+    if seconds >= 60:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds:.1f} s"
+
+
+# -- figures --------------------------------------------------------------------------------------
+
+def draw_figures(folder: Path, runs: list[RunRecord], rows: list[dict], paper: bool) -> list[str]:
+    import matplotlib  # noqa: PLC0415 - the report alone draws
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    out = folder / "figures"
+    out.mkdir(exist_ok=True)
+    written = []
+    by_env: dict[str, list[RunRecord]] = defaultdict(list)
+    for r in runs:
+        by_env[r.env].append(r)
+    for env, group in sorted(by_env.items(), key=lambda kv: ENV_ORDER.index(kv[0]) if kv[0] in ENV_ORDER else 99):
+        written.append(_learning_curves(plt, out, env, group, rows))
+        partition = _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy])
+        if partition:
+            written.append(partition)
+    written.append(_final_J_dots(plt, out, rows, runs, paper))
+    return [str(Path("figures") / Path(w).name) for w in written]
+
+
+def _settings_line(r: RunRecord) -> str:
+    c = r.config
+    return f"N={c['batch']}, H={c['horizon']}, gamma={c['gamma']}"
+
+
+def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: list[dict]) -> str:
+    from scipy.stats import t  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    for algo in sorted({r.algo for r in group}):
+        runs = [r for r in group if r.algo == algo]
+        length = max(len(r.curve) for r in runs)
+        curves = np.full((len(runs), length), np.nan)
+        for i, r in enumerate(runs):
+            curves[i, :len(r.curve)] = r.curve
+        count = np.sum(~np.isnan(curves), axis=0)
+        mean = np.nanmean(curves, axis=0)
+        colour = ALGO_COLORS.get(algo, None)
+        x = np.arange(length)
+        c = runs[0].config
+        step = f"{c['optimizer']} {c['step_size']:g}"
+        ax.plot(x, mean, color=colour, lw=1.4, label=f"{algo} ({len(runs)} seeds; {step})")
+        if len(runs) > 1:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                sd = np.nanstd(curves, axis=0, ddof=1)
+                half = np.where(count > 1, t.ppf(0.975, np.maximum(count - 1, 1)) * sd / np.sqrt(count), np.nan)
+            ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, lw=0)
+        for r in runs:  # expansions: a tick per split of every seed
+            for k in r.split_iterations:
+                ax.axvline(k, color=colour, alpha=0.25, lw=0.6, ls=":")
+    best = next((row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None), None)
+    if best is not None:
+        ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("J: batch-mean discounted return")
+    ax.set_title(f"{env}: learning curves, mean and 95% band over seeds ({_settings_line(group[0])}); "
+                 "dotted: expansions", fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    path = out / f"learning-{env}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def _final_partitions(plt, out: Path, env: str, runs: list[RunRecord]) -> str | None:
+    if not runs:
+        return None
+    dims = len(runs[0].policy["low"][0])
+    if dims not in (1, 2):
+        return None
+    runs = sorted(runs, key=lambda r: r.seed)
+    if dims == 1:
+        fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+        lo, hi = STATE_RANGES_1D.get(env, (None, None))
+        if lo is None:
+            cuts = [v for r in runs for v in np.asarray(r.policy["high"], dtype=float)[:, 0] if math.isfinite(v)]
+            lo, hi = (min(cuts) - 1.0, max(cuts) + 1.0) if cuts else (-1.0, 1.0)
+        for r in runs:
+            low, high, theta = (np.asarray(r.policy[k], dtype=float) for k in ("low", "high", "theta"))
+            order = np.argsort(np.clip(low[:, 0], lo, hi))
+            xs, ys = [], []
+            for m in order:
+                a, b = max(low[m, 0], lo), min(high[m, 0], hi)
+                xs += [a, b]
+                ys += [theta[m, 0], theta[m, 0]]
+            ax.plot(xs, ys, lw=1.2, label=f"seed {r.seed} ({len(theta)} regions)")
+        ax.set_xlabel("state s")
+        ax.set_ylabel("mean action of the region")
+        ax.set_title(f"{env}: final GAPS policies (piecewise constant), one line per seed", fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+    else:
+        cols = min(len(runs), 5)
+        rows = math.ceil(len(runs) / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.0 * rows + 0.6), squeeze=False,
+                                 constrained_layout=True)
+        norms = [np.linalg.norm(np.asarray(r.policy["theta"]), axis=1) for r in runs]
+        vmax = max(float(n.max()) for n in norms) or 1.0
+        cmap = plt.get_cmap("viridis")
+        bound = 5.0  # LQR's start states are in [-5, 5]^2
+        for ax, r, norm in zip(axes.flat, runs, norms):
+            low, high = (np.clip(np.asarray(r.policy[k], dtype=float), -bound, bound) for k in ("low", "high"))
+            for m in range(len(low)):
+                ax.add_patch(plt.Rectangle((low[m, 0], low[m, 1]), high[m, 0] - low[m, 0], high[m, 1] - low[m, 1],
+                                           facecolor=cmap(norm[m] / vmax), edgecolor="k", lw=0.5))
+            ax.set_xlim(-bound, bound)
+            ax.set_ylim(-bound, bound)
+            ax.set_title(f"seed {r.seed}: {len(low)} regions", fontsize=8)
+            ax.set_xlabel("s[0]", fontsize=8)
+            ax.set_ylabel("s[1]", fontsize=8)
+        for ax in list(axes.flat)[len(runs):]:
+            ax.axis("off")
+        mappable = plt.cm.ScalarMappable(norm=plt.Normalize(0, vmax), cmap=cmap)
+        fig.colorbar(mappable, ax=axes, label="|mean action| of the region", shrink=0.8)
+        fig.suptitle(f"{env}: final GAPS partitions (clipped to [-5, 5]^2)", fontsize=9)
+    path = out / f"partitions-{env}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper: bool) -> str:
+    envs = [e for e in ENV_ORDER if any(r["env"] == e for r in rows)] + sorted(
+        {r["env"] for r in rows} - set(ENV_ORDER))
+    fig, axes = plt.subplots(1, len(envs), figsize=(2.6 * len(envs) + 0.5, 3.8), squeeze=False,
+                             constrained_layout=True)
+    for ax, env in zip(axes.flat, envs):
+        algos = sorted({r.algo for r in runs if r.env == env})
+        for i, algo in enumerate(algos):
+            values = [r.final_J for r in runs if r.env == env and r.algo == algo and r.final_J is not None]
+            jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else [0.0]
+            ax.scatter(i + np.asarray(jitter), values, color=ALGO_COLORS.get(algo), s=18, zorder=3)
+            row = next(r for r in rows if r["env"] == env and r["algo"] == algo)
+            if math.isfinite(row["J_mean"]):
+                ax.hlines(row["J_mean"], i - 0.25, i + 0.25, color="k", lw=1.2, zorder=4)
+            if paper and row.get("paper_J") is not None:
+                ax.scatter([i + 0.3], [row["paper_J"]], marker="*", color="gray", s=60, zorder=3,
+                           label="paper" if i == 0 else None)
+        ax.set_xticks(range(len(algos)), algos)
+        ax.set_xlim(-0.6, len(algos) - 0.4)
+        ax.set_title(env, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    axes.flat[0].set_ylabel("final J (recorded evaluation)")
+    fig.suptitle("final J per seed (dots), mean (bar)" + (", the paper's value (star)" if paper else ""), fontsize=9)
+    path = out / "final-J.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
