@@ -181,21 +181,25 @@ def run_summary(run) -> dict:
 # -- one run, in a worker ---------------------------------------------------------------------
 
 class StopWhenSet:
-    """Raises KeyboardInterrupt after an iteration once `event` is set: the run ends cleanly
-    (RunFinished 'interrupted', a complete record) and can be continued later."""
+    """Raises KeyboardInterrupt after an iteration once `event` is set, or once the process that
+    started this worker is gone: the run ends cleanly (RunFinished 'interrupted', a complete
+    record) and can be continued later."""
 
-    def __init__(self, event) -> None:
-        self.event = event
+    def __init__(self, event, parent: int | None = None) -> None:
+        self.event, self.parent = event, parent
 
     def record(self, e) -> None:
-        if self.event is not None and isinstance(e, IterationDone) and self.event.is_set():
+        if not isinstance(e, IterationDone):
+            return
+        if (self.event is not None and self.event.is_set()) or (self.parent is not None and os.getppid() != self.parent):
             raise KeyboardInterrupt
 
     def close(self) -> None:
         pass
 
 
-def run_one(spec: dict, options: dict, command_line: list[str], force: bool = False, stop=None) -> dict:
+def run_one(spec: dict, options: dict, command_line: list[str], force: bool = False, stop=None,
+            parent: int | None = None) -> dict:
     """Train (or continue) one run of a sweep into its record; returns its status line.
 
     Runs in a worker (a local process or a Ray task). A partial record left by an earlier
@@ -218,7 +222,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
                 res.publish()
                 outcome["resumed"] = True
                 try:
-                    train(res.config, Tee(res.recorder, StopWhenSet(stop)), start=res.state)
+                    train(res.config, Tee(res.recorder, StopWhenSet(stop, parent)), start=res.state)
                 finally:
                     res.recorder.close()
                     res.release()
@@ -234,7 +238,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             try:
                 if opts.rerun:
                     sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line))
-                train(config, Tee(*sinks, StopWhenSet(stop)))
+                train(config, Tee(*sinks, StopWhenSet(stop, parent)))
             finally:
                 for sink in sinks:
                     sink.close()
@@ -269,8 +273,8 @@ def _init_local_worker(stop) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _run_local(spec: dict, options: dict, command_line: list[str], force: bool) -> dict:
-    return run_one(spec, options, command_line, force, _WORKER_STOP)
+def _run_local(spec: dict, options: dict, command_line: list[str], force: bool, parent: int) -> dict:
+    return run_one(spec, options, command_line, force, _WORKER_STOP, parent)
 
 
 class LocalExecutor:
@@ -286,7 +290,7 @@ class LocalExecutor:
                                         initargs=(self.stop,))
 
     def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
-        return self.pool.submit(_run_local, spec, options, command_line, force)
+        return self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
 
     def wait_any(self, handles, timeout: float):
         done, _ = wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)
@@ -314,6 +318,8 @@ class RayExecutor:
 
         self.ray = ray
         self.started_here = not ray.is_initialized()
+        if address not in (None, "auto") and self.started_here:
+            _check_reachable(address)
         try:
             if address is None:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
@@ -361,6 +367,18 @@ class RayExecutor:
     def shutdown(self, now: bool = False) -> None:
         if self.started_here:
             self.ray.shutdown()
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Ray waits minutes for an address that does not answer; ask it first, briefly."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e) or type(e).__name__
+        raise SweepError(f"cannot reach a Ray cluster at {address!r} ({why}); give HOST:PORT of its head node "
+                         "(ray start --head prints it) or auto") from None
 
 
 def _probe_directory(out: str, node: str) -> str:
@@ -436,6 +454,9 @@ class Progress:
             J = _finite(s.get("final_J"))
             what = (f"J {J:.5g} ({s.get('eval_episodes')} episodes)" if J is not None else "J not evaluated") + \
                    f", {s.get('params')} parameters, {s.get('splits')} splits, {s.get('wall_time_s') or 0:.1f} s"
+        elif r.status == "interrupted":
+            what = (f"stopped after {s['iterations']} iterations" if s.get("iterations") is not None else "stopped") + \
+                   "; run the same sweep again to continue it"
         else:
             what = r.error or "(no message)"
         if self.tty:
@@ -540,6 +561,8 @@ def sweep(
         raise SweepError(f"--workers must be >= 1; got {workers}")
     if executor not in EXECUTORS:
         raise SweepError(f"--executor must be one of {', '.join(EXECUTORS)}; got {executor!r}")
+    if executor == "ray" and ray_address not in (None, "auto"):
+        _check_reachable(ray_address)  # before anything else: fail fast
     _check_directory(out)
     runs = [RunStatus(s) for s in specs]
     remaining = {}
@@ -569,11 +592,12 @@ def sweep(
     t0 = time.monotonic()
     interrupted = False
     if todo:
-        pool = LocalExecutor(workers) if executor == "local" else RayExecutor(workers, ray_address, out)
-        try:
-            interrupted = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
-        finally:
-            pool.shutdown(now=interrupted == "now")
+        with _interrupts_stop():
+            pool = LocalExecutor(workers) if executor == "local" else RayExecutor(workers, ray_address, out)
+            try:
+                interrupted = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
+            finally:
+                pool.shutdown(now=interrupted == "now")
     progress.close()
     sweep_file.write(runs)
     return SweepResult(runs, bool(interrupted), time.monotonic() - t0)
@@ -584,7 +608,7 @@ def _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progre
     running: dict = {}
     stopping = False
     opts = asdict(options)
-    while queue or running:
+    while running or (queue and not stopping):
         try:
             while queue and len(running) < pool.workers and not stopping:
                 r = queue.pop(0)
@@ -610,6 +634,24 @@ def _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progre
                  "(Ctrl-C again to stop at once); the rest stay pending")
             pool.request_stop(list(running))
     return stopping
+
+
+class _interrupts_stop:
+    """Ctrl-C, SIGTERM and SIGHUP raise KeyboardInterrupt in the sweep (also where the shell
+    started it with SIGINT ignored, as for background jobs): the sweep stops cleanly."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def __enter__(self):
+        self.previous = {s: signal.signal(s, self._raise) for s in self.SIGNALS}
+
+    def __exit__(self, *exc):
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
 
 
 def _check_directory(out: Path) -> None:

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+from collections import defaultdict
 
 import numpy as np
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+WALL_CLOCK = "/run/wall_clock"
 
 
 def assert_same(a, b, path: str = "event") -> None:
@@ -33,3 +38,24 @@ def assert_same(a, b, path: str = "event") -> None:
         assert a == b, f"{path}: {a!r} != {b!r}"
         both_numbers = isinstance(a, numbers.Number) and isinstance(b, numbers.Number)
         assert type(a) is type(b) or both_numbers, f"{path}: {type(a).__name__} != {type(b).__name__}"
+
+
+def record_messages(path) -> dict[str, list[tuple[int, int, bytes]]]:
+    """topic -> [(log_time, publish_time, data)] of every message but the wall clock."""
+    out, channels = defaultdict(list), {}
+    with open(path, "rb") as f:
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Channel):
+                channels[r.id] = r.topic
+            elif isinstance(r, Message) and channels[r.channel_id] != WALL_CLOCK:
+                out[channels[r.channel_id]].append((r.log_time, r.publish_time, r.data))
+    return dict(out)
+
+
+def assert_identical(path, reference) -> None:
+    got, want = record_messages(path), record_messages(reference)
+    assert sorted(got) == sorted(want), (sorted(got), sorted(want))
+    for topic in want:
+        assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
+        for i, (a, b) in enumerate(zip(got[topic], want[topic])):
+            assert a == b, f"{topic} message {i} differs"

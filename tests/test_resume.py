@@ -16,14 +16,13 @@ import signal
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
+
+from conftest import assert_identical
 
 from gaps import Config, TrainingDiverged, train
 from gaps.events import IterationDone, RunEvaluated, RunFinished
@@ -33,7 +32,6 @@ from replay.resume import NothingToResume, ResumeError, prepare_resume, resume
 from replay.run import open_run
 
 REPO = Path(__file__).resolve().parent.parent
-WALL_CLOCK = "/run/wall_clock"
 
 CONFIGS = {
     "gpomdp-lqr1d": dict(env="lqr1d", algo="gpomdp", iterations=80),
@@ -49,27 +47,6 @@ CONFIGS = {
 }
 SWIMMER = dict(env="swimmer", algo="gaps", iterations=8, batch=8, horizon=30, max_epoch_iterations=3,
                expansion_retries=3, eval_episodes=8, threads=1)
-
-
-def record_messages(path) -> dict[str, list[tuple[int, int, bytes]]]:
-    """topic -> [(log_time, publish_time, data)] of every message but the wall clock."""
-    out, channels = defaultdict(list), {}
-    with open(path, "rb") as f:
-        for r in StreamReader(f, validate_crcs=True).records:
-            if isinstance(r, Channel):
-                channels[r.id] = r.topic
-            elif isinstance(r, Message) and channels[r.channel_id] != WALL_CLOCK:
-                out[channels[r.channel_id]].append((r.log_time, r.publish_time, r.data))
-    return dict(out)
-
-
-def assert_identical(path, reference) -> None:
-    got, want = record_messages(path), record_messages(reference)
-    assert sorted(got) == sorted(want), (sorted(got), sorted(want))
-    for topic in want:
-        assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
-        for i, (a, b) in enumerate(zip(got[topic], want[topic])):
-            assert a == b, f"{topic} message {i} differs"
 
 
 def record(config: dict, path: Path, **options) -> Path:

@@ -1,0 +1,207 @@
+"""gaps sweep and gaps report: many runs, records checked against single runs, a report whose
+every number is re-derived here from the records with independent code."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_identical
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from scipy import stats
+
+from gaps import Config, train
+from recorders.mcap_recorder import McapRecorder
+from replay.report import report
+from replay.run import open_run
+from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, sweep
+
+REPO = Path(__file__).resolve().parent.parent
+SETTINGS = {"iterations": 30, "eval_episodes": 300, "batch": 40}
+ENVS, ALGOS, SEEDS = ["lqr1d", "minigolf"], ["gaps", "gpomdp"], [0, 1]
+NO_RERUN = RecordOptions(rerun=False)
+
+
+def cli(*args, **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "replay.cli", *args], capture_output=True, text=True, env=env,
+                          timeout=300, **kw)
+
+
+def reference(config: Config, path: Path) -> Path:
+    rec = McapRecorder(path, command_line=["test"])
+    try:
+        train(config, rec)
+    finally:
+        rec.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    specs = plan(ENVS, ALGOS, SEEDS, SETTINGS, out)
+    result = sweep(specs, out, workers=2, options=NO_RERUN, command_line=["gaps", "sweep", "test"], quiet=True)
+    return out, specs, result
+
+
+def test_seeds_parse_as_documented():
+    assert parse_seeds("5") == [0, 1, 2, 3, 4] and parse_seeds("3-7") == [3, 4, 5, 6, 7]
+    assert parse_seeds("0,4,9") == [0, 4, 9]
+    for bad in ("0", "-1", "7-3", "a", "1,1", ""):
+        with pytest.raises(SweepError):
+            parse_seeds(bad)
+
+
+def test_sweep_records_equal_single_runs_and_sweep_json(swept, tmp_path):
+    out, specs, result = swept
+    assert [r.status for r in result.runs] == ["done"] * 8 and not result.interrupted
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["command_line"] == "gaps sweep test" and doc["counts"]["done"] == 8
+    by_name = {r["name"]: r for r in doc["runs"]}
+    for spec in specs:
+        entry = by_name[spec.name]
+        assert entry["status"] == "done" and Config.from_dict(entry["config"]) == spec.config
+        assert entry["wall_time_s"] > 0 and entry["params"] >= 1
+        assert_identical(spec.path, reference(spec.config, tmp_path / f"{spec.name}.mcap"))
+
+
+def test_running_again_skips_and_other_settings_are_refused(swept):
+    out, specs, _ = swept
+    stamps = {s.path: s.path.stat().st_mtime_ns for s in specs}
+    again = sweep(specs, out, workers=2, options=NO_RERUN, quiet=True)
+    assert all(r.status == "done" for r in again.runs)
+    assert {s.path: s.path.stat().st_mtime_ns for s in specs} == stamps  # nothing was rewritten
+    other = plan(["lqr1d"], ["gaps"], [0], {**SETTINGS, "alpha": 0.1}, out)
+    with pytest.raises(SweepError, match="lqr1d-gaps-seed0.mcap exists with other settings.*alpha"):
+        sweep(other, out, workers=1, options=NO_RERUN, quiet=True)
+    assert {s.path: s.path.stat().st_mtime_ns for s in specs} == stamps
+
+
+def test_an_incomplete_record_is_continued(swept, tmp_path):
+    out, specs, _ = swept
+    spec = next(s for s in specs if s.config.env == "minigolf" and s.config.algo == "gaps")
+    folder = tmp_path / "partial"
+    folder.mkdir()
+    cut = folder / spec.path.name
+    data = spec.path.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    specs_here = plan(["minigolf"], ["gaps"], [spec.config.seed], SETTINGS, folder)
+    result = sweep(specs_here, folder, workers=1, options=NO_RERUN, quiet=True)
+    assert result.runs[0].status == "done" and result.runs[0].summary["resumed"]
+    assert_identical(cut, spec.path)
+
+
+def _independent_rows(folder: Path) -> dict:
+    """(env, algo) -> final J per seed, straight from each record's /run/evaluation, decoded with
+    mcap's own protobuf decoder (not this project's reader)."""
+    rows: dict = {}
+    for path in sorted(folder.glob("*.mcap")):
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            config = json.loads({m.name: m.metadata for m in reader.iter_metadata()}["gaps.run"]["config_json"])
+            (evaluation,) = [m for _, _, _, m in reader.iter_decoded_messages(topics=["/run/evaluation"])]
+            J = [m.J for _, _, _, m in reader.iter_decoded_messages(topics=["/iteration/scalars"])]
+        rows.setdefault((config["env"], config["algo"]), []).append((evaluation.J, float(np.mean(J[-10:]))))
+    return rows
+
+
+def test_report_numbers_are_those_of_the_records(swept):
+    out, _, _ = swept
+    result = report(out, paper=True, command_line="gaps report test")
+    with open(out / "report.csv") as f:
+        table = {(r["env"], r["algo"]): r for r in csv.DictReader(f)}
+    assert set(table) == {(e, a) for e in ENVS for a in ALGOS}
+    for key, values in _independent_rows(out).items():
+        row = table[key]
+        for column, k in (("J", 0), ("J_last10", 1)):
+            x = np.array([v[k] for v in values])
+            half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+            assert float(row[f"{column}_mean"]) == pytest.approx(x.mean(), rel=1e-12)
+            assert float(row[f"{column}_ci_low"]) == pytest.approx(x.mean() - half, rel=1e-12)
+            assert float(row[f"{column}_ci_high"]) == pytest.approx(x.mean() + half, rel=1e-12)
+        assert int(row["seeds"]) == 2
+    assert table[("lqr1d", "gaps")]["paper_J"] == "-15.3" and table[("minigolf", "gpomdp")]["paper_d"] == "1"
+    assert float(table[("lqr1d", "gpomdp")]["J_star_exact"]) == pytest.approx(-14.0463, abs=1e-3)
+    assert float(table[("lqr1d", "gpomdp")]["params_mean"]) == 1.0
+    doc = json.loads((out / "report.json").read_text())
+    assert len(doc["runs"]) == 8 and all(r["final_J"] is not None for r in doc["runs"])
+    for figure in doc["figures"]:
+        assert (out / figure).stat().st_size > 10_000  # a drawn PNG
+    assert {Path(f).name for f in doc["figures"]} >= {"learning-lqr1d.png", "learning-minigolf.png", "final-J.png",
+                                                      "partitions-lqr1d.png"}
+    md = (out / "report.md").read_text()
+    assert "| lqr1d | gaps | 2 |" in md and "Paper values" in md and result.unreadable == []
+
+
+def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
+    out, specs, _ = swept
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for s in specs[:2]:
+        (folder / s.path.name).write_bytes(s.path.read_bytes())
+    bad = folder / "broken.mcap"
+    data = bytearray(specs[2].path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # a flipped byte inside a chunk
+    bad.write_bytes(bytes(data))
+    done = cli("report", str(folder))
+    assert done.returncode == 0, done.stderr
+    assert "broken.mcap" in done.stderr and "left out" in done.stderr
+    md = (folder / "report.md").read_text()
+    assert "Unreadable, left out" in md and "broken.mcap" in md
+
+
+@pytest.mark.parametrize("args", [
+    ["sweep", "--env", "lqr1d,nope", "--out", "D"],
+    ["sweep", "--env", "lqr1d", "--seeds", "0", "--out", "D"],
+    ["sweep", "--env", "lqr1d", "--workers", "0", "--out", "D"],
+    ["sweep", "--env", "lqr1d", "--out", "/proc/forbidden"],
+    ["sweep", "--env", "lqr1d", "--executor", "ray", "--ray-address", "127.0.0.1:9", "--out", "D"],
+    ["sweep", "--env", "lqr1d", "--iterations", "0", "--out", "D"],
+    ["report", "EMPTY"],
+    ["report", "missing-dir"],
+    ["reproduce", "table1", "--envs", "lqr3d"],
+])
+def test_bad_input_is_one_line_and_exit_2(args, tmp_path):
+    (tmp_path / "EMPTY").mkdir()
+    done = cli(*args, cwd=tmp_path)
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert not (tmp_path / "D" / "sweep.json").exists()
+
+
+def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
+    out = tmp_path / "int"
+    args = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", "3", "--out", str(out), "--workers", "2",
+            "--iterations", "2000", "--no-rerun", "--eval-episodes", "200"]
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(out.glob("*.mcap")):
+        time.sleep(0.05)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    doc = json.loads((out / "sweep.json").read_text())
+    statuses = sorted(r["status"] for r in doc["runs"])
+    assert "interrupted" in statuses and "running" not in statuses, statuses
+    for r in doc["runs"]:
+        if r["status"] == "interrupted":
+            with open_run(r["path"]) as run:
+                assert run.complete and run.finished.reason == "interrupted"
+    again = cli(*args)
+    assert again.returncode == 0, again.stderr
+    for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
+        assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
