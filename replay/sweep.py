@@ -23,6 +23,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -643,7 +644,9 @@ class _interrupts_stop:
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __enter__(self):
-        self.previous = {s: signal.signal(s, self._raise) for s in self.SIGNALS}
+        # (signals reach only the main thread; a sweep run from another thread leaves them alone)
+        main = threading.current_thread() is threading.main_thread()
+        self.previous = {s: signal.signal(s, self._raise) for s in self.SIGNALS} if main else {}
 
     def __exit__(self, *exc):
         for s, handler in self.previous.items():
