@@ -1,24 +1,27 @@
-"""Cost of the Rerun view (recorders.rerun_recorder) per iteration, and the .rrd size per iteration.
+"""Cost of the Rerun view (recorders.rerun_recorder / rerun_rrd): `gaps train` side by side, and per iteration.
 
-    .venv/bin/python benchmarks/bench_rerun.py [--iterations 1000] [--ant-iterations 100] [--repeats 3]
+    .venv/bin/python benchmarks/bench_rerun.py [--iterations 1000] [--repeats 5] [--ant-iterations 100]
 
-1. lqr1d GAPS, `gaps.train` defaults (1000 iterations, N=100, H=10): training wall time without
-   a recorder and with the Rerun recorder (median of --repeats, alternated), the time spent
-   inside the recorder's record()/close() calls, and the .rrd bytes per iteration.
+1. The target (issues 12, 13): `gaps train --env lqr1d --algo gaps --iterations 1000` as a user
+   runs it, in three variants alternated in one script run -- `--no-record`, `--no-rerun` (MCAP
+   only) and the default (MCAP + Rerun) -- each a fresh process (start-up, imports, final
+   evaluation included). Medians of --repeats of wall time, and of CPU time (the process and its
+   children: the .rrd is written by a child process on the other core). The Rerun part is
+   (default - MCAP only) / no recording; target <= 0.10 of the x1.20 the default may cost.
 2. MuJoCo-Ant-size synthetic iterations (N=100, H=200, dS=27, dA=8, 16 regions; states are
-   smooth random walks, as in bench_record.py): time in record()/close() per iteration, against
-   (a) the numpy part of a GAPS iteration on such a batch (scores + GPOMDP gradient; no
-   simulation, so a lower bound on training time) and (b) that plus the simulation time of
-   N*H Ant steps at the REFERENCE.md anchor (mujoco.batch, 2 threads: 11.5k steps/s).
-The one-time cost of importing rerun (and pyarrow/pandas) is printed separately.
-Target (issue 5): logging overhead <= 10% of training wall time.
+   smooth random walks, as in bench_record.py): time in the recorder's record()/close() per
+   iteration in the training process, background writer (what `gaps train` does) and in-process
+   writer (what `gaps replay to-rerun` does), against the numpy part of a GAPS iteration on such
+   a batch and the simulation time of N*H Ant steps at the REFERENCE.md anchor (11.5k steps/s).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,13 +30,7 @@ from pathlib import Path
 os.environ.setdefault("CI", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-t_import = time.perf_counter()
-import rerun  # noqa: E402,F401
-import pyarrow as pa  # noqa: E402
 import numpy as np  # noqa: E402
-
-pa.array(np.arange(3))  # pyarrow's first numpy conversion imports pandas when it is installed
-IMPORT_SECONDS = time.perf_counter() - t_import
 
 from bench_record import ant_sized_events  # noqa: E402
 from gaps import Config, ListRecorder, train  # noqa: E402
@@ -44,6 +41,7 @@ from gaps.policies import GaussianMean, PiecewisePolicy  # noqa: E402
 from recorders.rerun_recorder import RerunRecorder  # noqa: E402
 
 ANT_STEPS_PER_SECOND = 11_500  # REFERENCE.md: mujoco.batch.Batch, closed loop, 2 threads, Ant
+REPO = Path(__file__).resolve().parent.parent
 
 
 class Timed:
@@ -63,28 +61,37 @@ class Timed:
         self.seconds += time.perf_counter() - t
 
 
-def lqr(iterations: int, repeats: int, folder: str) -> None:
-    config = Config(env="lqr1d", algo="gaps", seed=0, iterations=iterations)
-    train(Config(env="lqr1d", algo="gaps", seed=0, iterations=20), RerunRecorder(os.path.join(folder, "warm.rrd"), metadata={}))
-    bare, with_rerun, inside, size = [], [], [], 0
-    for r in range(repeats):
-        t = time.perf_counter()
-        train(config)
-        bare.append(time.perf_counter() - t)
-        path = os.path.join(folder, f"lqr-{r}.rrd")
-        rec = Timed(RerunRecorder(path, metadata={}))
-        t = time.perf_counter()
-        train(config, rec)
-        rec.close()
-        with_rerun.append(time.perf_counter() - t)
-        inside.append(rec.seconds)
-        size = os.path.getsize(path)
-    b, w, i = statistics.median(bare), statistics.median(with_rerun), statistics.median(inside)
-    print(f"lqr1d GAPS, {iterations} iterations (N=100, H=10), median of {repeats}:")
-    print(f"  training alone            {b:8.3f} s  ({b / iterations * 1e3:.3f} ms/iteration)")
-    print(f"  training + Rerun recorder {w:8.3f} s  -> wall-time overhead {(w - b) / b:6.1%}")
-    print(f"  time inside the recorder  {i:8.3f} s  ({i / iterations * 1e6:.0f} us/iteration) -> {i / b:6.1%} of training")
-    print(f"  .rrd size                 {size / 1e6:8.3f} MB  ({size / iterations / 1e3:.2f} kB/iteration)")
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def cli(iterations: int, repeats: int, folder: str) -> None:
+    variants = {"no recording": ["--no-record"], "MCAP only": ["--no-rerun"], "MCAP + Rerun (default)": []}
+    base = [sys.executable, "-m", "replay.cli", "train", "--env", "lqr1d", "--algo", "gaps", "--iterations",
+            str(iterations), "--seed", "0", "--quiet", "--force", "--out", os.path.join(folder, "run")]
+    wall = {k: [] for k in variants}
+    cpu = {k: [] for k in variants}
+    subprocess.run(base + ["--iterations", "5"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    for _ in range(repeats):
+        for name, extra in variants.items():
+            c0, t0 = children_cpu(), time.perf_counter()
+            subprocess.run(base + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(children_cpu() - c0)
+    w = {k: statistics.median(v) for k, v in wall.items()}
+    c = {k: statistics.median(v) for k, v in cpu.items()}
+    none, mcap, both = (w[k] for k in variants)
+    print(f"gaps train --env lqr1d --algo gaps --iterations {iterations}, median of {repeats} alternated runs "
+          f"(load {os.getloadavg()[0]:.2f}):")
+    for k in variants:
+        print(f"  {k:24s} wall {w[k]:6.2f} s (x{w[k] / none:4.2f})   CPU incl. children {c[k]:6.2f} s "
+              f"(x{c[k] / c['no recording']:4.2f})")
+    print(f"  Rerun part of the default: wall +{(both - mcap) / none:.3f} of training alone (target <= 0.10), "
+          f"CPU +{(c['MCAP + Rerun (default)'] - c['MCAP only']) / c['no recording']:.3f}; "
+          f"default vs no recording x{both / none:.2f} (target <= x1.20)")
+    size = os.path.getsize(os.path.join(folder, "run.rrd"))
+    print(f"  .rrd size {size / 1e6:.2f} MB ({size / iterations / 1e3:.2f} kB/iteration)")
 
 
 def ant(iterations: int, folder: str, lqr_events_start) -> None:
@@ -104,12 +111,14 @@ def ant(iterations: int, folder: str, lqr_events_start) -> None:
 
     events[0] = replace(start, state_dim=27, action_dim=8, params_per_region=8, partition=partition,
                         initial_params=np.zeros(16 * 8))
-    path = os.path.join(folder, "ant.rrd")
-    rec = Timed(RerunRecorder(path, metadata={}))
-    for e in events:
-        rec.record(e)
-    rec.close()
-    per_it = rec.seconds / iterations
+    per_it = {}
+    for background in (True, False):
+        path = os.path.join(folder, f"ant-{background}.rrd")
+        rec = Timed(RerunRecorder(path, metadata={}, background=background))
+        for e in events:
+            rec.record(e)
+        rec.close()
+        per_it[background] = rec.seconds / iterations
     # The numpy part of one GAPS iteration on such a batch (no simulation).
     policy = PiecewisePolicy(partition, np.zeros((16, 8)), GaussianMean(8, 0.1))
     compute = []
@@ -124,9 +133,10 @@ def ant(iterations: int, folder: str, lqr_events_start) -> None:
     sim = 100 * 200 / ANT_STEPS_PER_SECOND
     size = os.path.getsize(path)
     print(f"Ant-size synthetic iterations (N=100, H=200, dS=27, dA=8, 16 regions), {iterations} iterations:")
-    print(f"  time inside the recorder  {per_it * 1e3:8.3f} ms/iteration")
-    print(f"  GAPS numpy compute alone  {c * 1e3:8.3f} ms/iteration -> overhead {per_it / c:6.1%} (lower bound of training time)")
-    print(f"  + Ant simulation anchor   {(c + sim) * 1e3:8.1f} ms/iteration -> overhead {per_it / (c + sim):6.2%}")
+    for background, label in ((True, "background writer"), (False, "in-process writer")):
+        t = per_it[background]
+        print(f"  recorder, {label:17s} {t * 1e3:8.3f} ms/iteration in the caller -> {t / c:6.1%} of the GAPS numpy "
+              f"compute ({c * 1e3:.1f} ms), {t / (c + sim):6.2%} with the Ant simulation anchor ({(c + sim) * 1e3:.0f} ms)")
     print(f"  .rrd size                 {size / 1e6:8.3f} MB  ({size / iterations / 1e3:.2f} kB/iteration; "
           f"1000 iterations ~ {size / iterations * 1000 / 1e6:.0f} MB)")
 
@@ -135,14 +145,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--ant-iterations", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    print(f"one-time: import rerun + pyarrow (+ pandas if installed): {IMPORT_SECONDS:.2f} s")
     lqr_events = ListRecorder()
     train(Config(env="lqr1d", algo="gaps", iterations=2, seed=0), lqr_events)
     start = [e for e in lqr_events.events if not isinstance(e, RunFinished)][0]
     with tempfile.TemporaryDirectory() as folder:
-        lqr(args.iterations, args.repeats, folder)
+        cli(args.iterations, args.repeats, folder)
         ant(args.ant_iterations, folder, start)
 
 

@@ -4,16 +4,20 @@
 `recorders.mcap_reader.read_recording` gives back to the same `RerunRecorder` that `gaps train`
 uses live, so the two files hold the same data. `view` opens the Rerun viewer on a run: the
 native viewer when a display exists, or (`web=True`) the web viewer served on 127.0.0.1 only,
-with the URL printed. Both read files only; nothing is fetched from the network.
+with the URL printed: the viewer page comes from the `rerun` executable's static web server and
+the .rrd from a small HTTP server here, so the page downloads the file once (no live stream
+through a gRPC proxy, which kept the server busy and made the page load slowly). Both read files only; nothing is fetched from the network.
 """
 
 from __future__ import annotations
 
+import http.server
 import os
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from urllib.parse import quote
 
@@ -21,7 +25,7 @@ from .mcap_reader import read_recording
 from .rerun_recorder import RecordingExists, RerunRecorder, rerun_path_for
 
 DEFAULT_WEB_PORT = 9090
-DEFAULT_GRPC_PORT = 9876
+DEFAULT_DATA_PORT = 9091
 
 
 class ViewError(RuntimeError):
@@ -121,21 +125,59 @@ def _die_with_parent() -> None:
         pass
 
 
-def web_url(web_port: int, grpc_port: int) -> str:
-    return f"http://127.0.0.1:{web_port}/?url={quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}"
+class _RrdHandler(http.server.BaseHTTPRequestHandler):
+    """Serves one file, read from disk on each request; any other path is 404. Quiet."""
+
+    rrd: Path
+    name: str
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's naming
+        if self.path.split("?")[0] != "/" + self.name:
+            self.send_error(404)
+            return
+        data = self.rrd.read_bytes()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Access-Control-Allow-Origin", "*")  # the viewer page is on another port of 127.0.0.1
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(data)
+
+    def log_message(self, *args) -> None:
+        pass
 
 
-def web_command(rrd: Path, web_port: int, grpc_port: int) -> list[str]:
-    return [rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-            "--port", str(grpc_port), str(rrd)]
+def serve_rrd(rrd: Path, port: int) -> http.server.ThreadingHTTPServer:
+    """An HTTP server on 127.0.0.1:`port` that serves the file `rrd` as /<its name> (call shutdown() to stop)."""
+    handler = type("Handler", (_RrdHandler,), {"rrd": Path(rrd), "name": quote(Path(rrd).name)})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
 
 
-def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = None, grpc_port: int | None = None,
+def data_url(rrd: Path, data_port: int) -> str:
+    return f"http://127.0.0.1:{data_port}/{quote(Path(rrd).name)}"
+
+
+def web_url(web_port: int, data: str) -> str:
+    """The viewer page that opens the recording at the HTTP URL `data`."""
+    return f"http://127.0.0.1:{web_port}/?url={quote(data, safe='')}"
+
+
+def web_command(web_port: int, data: str) -> list[str]:
+    """The web viewer's static server on 127.0.0.1 (no gRPC proxy: the page fetches `data` itself)."""
+    return [rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), data]
+
+
+def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = None, data_port: int | None = None,
          stream=None) -> int:
     """Open the viewer on RUN (.rrd, or .mcap converted on the fly); blocks until it exits. Returns an exit code.
 
     web=False: the native viewer (needs a display: DISPLAY or WAYLAND_DISPLAY on Linux).
-    web=True: serves the web viewer and the data on 127.0.0.1 only and prints the URL; Ctrl-C stops it.
+    web=True: serves the web viewer and the .rrd file on 127.0.0.1 only and prints the URL; Ctrl-C
+    stops both. The page downloads the file once over HTTP and draws it; nothing is streamed, so
+    the servers are idle once it has loaded.
     """
     stream = sys.stderr if stream is None else stream
     with tempfile.TemporaryDirectory(prefix="gaps-view-") as scratch:
@@ -146,21 +188,27 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
                     raise ViewError("no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer")
                 return subprocess.call([rerun_cli(), str(rrd)])
             wp = _port(web_port, DEFAULT_WEB_PORT, "web viewer")
-            gp = _port(grpc_port, DEFAULT_GRPC_PORT, "data")
-            command = web_command(rrd, wp, gp)
+            dp = _port(data_port, DEFAULT_DATA_PORT, "data")
+            data = data_url(rrd, dp)
+            command = web_command(wp, data)
         except (ViewError, RecordingExists) as e:
             print(f"gaps view: error: {e}", file=stream)
             return 2
-        print(f"gaps view: serving {rrd} on 127.0.0.1; open {web_url(wp, gp)}  (Ctrl-C stops)", file=stream, flush=True)
+        server = serve_rrd(rrd, dp)
+        print(f"gaps view: serving {rrd} on 127.0.0.1; open {web_url(wp, data)}  (Ctrl-C stops)", file=stream, flush=True)
         preexec = _die_with_parent if sys.platform.startswith("linux") else None
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                   preexec_fn=preexec)
         try:
-            _, err = process.communicate()
-        except KeyboardInterrupt:
-            process.terminate()
-            process.wait(timeout=10)
-            return 130
+            process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                       preexec_fn=preexec)
+            try:
+                _, err = process.communicate()
+            except KeyboardInterrupt:
+                process.terminate()
+                process.wait(timeout=10)
+                return 130
+        finally:
+            server.shutdown()
+            server.server_close()
         if process.returncode:
             print(f"gaps view: the rerun viewer exited with {process.returncode}: {err.strip()[-500:]}", file=stream)
         return process.returncode

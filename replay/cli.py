@@ -203,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("run", metavar="RUN")
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
     view.add_argument("--port", type=int, help="web viewer port (default: 9090, or a free one)")
+    view.add_argument("--data-port", type=int, help="port that serves the .rrd file to the page (default: 9091, or a free one)")
     return parser
 
 
@@ -534,7 +535,8 @@ def _train(args: argparse.Namespace) -> int:
                                       compression=args.compression, command_line=command_line))
             if not args.no_rerun:
                 rrd_path = rerun_path_for(path)
-                sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line))
+                # background: the .rrd is written by a child process, on the other core
+                sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line, background=True))
         except (RecordingExists, OSError) as e:
             for sink in sinks:
                 sink.close()
@@ -595,7 +597,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "envs":
             return _envs()
         if args.command == "view":
-            return view(args.run, web=args.web, web_port=args.port)
+            return view(args.run, web=args.web, web_port=args.port, data_port=args.data_port)
         if args.command == "replay":
             return run_command(args)
     except BrokenPipeError:  # e.g. `gaps replay policy ... | head`: stop quietly

@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -20,8 +21,12 @@ from gaps import Config, train
 from gaps.events import Tee
 from recorders.mcap_reader import read_recording
 from recorders.mcap_recorder import McapRecorder
+from gaps.envs import make_env
+from gaps.lqr_exact import best_linear_policy
 from recorders.rerun_recorder import RecordingExists, RerunRecorder, clipped_boxes, rerun_path_for
-from recorders.rerun_view import resolve_rrd, rerun_cli, to_rerun, view, web_command, web_url, _free_port
+from recorders.rerun_rrd import Canvas, nice_ticks, read_frame, tick_label, write_frame
+from recorders.rerun_view import (_free_port, data_url, resolve_rrd, rerun_cli, serve_rrd, to_rerun, view, web_command,
+                                  web_url)
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "recordings" / "sample-lqr1d-gaps.mcap"
@@ -29,11 +34,12 @@ COMMAND = ["gaps", "train", "--test"]
 CLI_ENV = {**os.environ, "CI": "1"}
 
 
-def run(folder: Path, name: str, **config):
-    """A small run written to NAME.mcap and NAME.rrd through one Tee, as `gaps train` does."""
+def run(folder: Path, name: str, background: bool = True, **config):
+    """A small run written to NAME.mcap and NAME.rrd through one Tee, as `gaps train` does (the .rrd by a child process)."""
     mcap, rrd = folder / f"{name}.mcap", folder / f"{name}.rrd"
     result = train(Config(seed=0, **config), Tee(McapRecorder(mcap, command_line=COMMAND),
-                                                 RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None)))
+                                                 RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None,
+                                                               background=background)))
     return result, mcap, rrd
 
 
@@ -106,22 +112,28 @@ def test_partition_at_the_last_iteration_is_the_final_policy(lqr1d):
     assert column(last, "/partition", "gaps.Partition:low")[0] == low.ravel().tolist()
 
     # The drawn regions at the last iteration: the final boxes clipped to the visited states, and the final means.
-    boxes = table(rrd, "/state/plot/regions")
-    assert boxes.column("iteration").to_pylist()[-1] == 59
-    centers = np.array(column(boxes, "/state/plot/regions", "Boxes2D:centers")[-1])
-    half = np.array(column(boxes, "/state/plot/regions", "Boxes2D:half_sizes")[-1])
+    drawn = table(rrd, "/policy/values")
+    assert drawn.column("iteration").to_pylist()[-1] == 59
     events = read_recording(mcap).iterations
-    visited = np.concatenate([e.batch.states[:, :-1][e.batch.alive].astype(np.float32) for e in events])
+    visited = np.concatenate([e.batch.states[:, :-1][e.batch.alive] for e in events])
     lo, hi = clipped_boxes(low, high, visited.min(axis=0), visited.max(axis=0))
-    np.testing.assert_allclose(centers[:, 0] - half[:, 0], lo[:, 0].astype(np.float32), rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(centers[:, 0] + half[:, 0], hi[:, 0].astype(np.float32), rtol=1e-6, atol=1e-6)
-    labels = column(boxes, "/state/plot/regions", "Boxes2D:labels")[-1]
-    assert labels == [f"r{m}: {v:.3g}" for m, v in enumerate(result.policy.theta[:, 0])]
-    # 1-D state: the piecewise-constant curve of the action means, two points per region
-    curve = np.array(column(table(rrd, "/state/plot/policy"), "/state/plot/policy", "LineStrips2D:strips")[-1][0])
+    order = np.argsort(lo[:, 0], kind="stable")
+    np.testing.assert_array_equal(column(drawn, "/policy/values", "gaps.RegionsDrawn:region")[-1], order)
+    np.testing.assert_array_equal(column(drawn, "/policy/values", "gaps.RegionsDrawn:low")[-1], lo[order, 0])
+    np.testing.assert_array_equal(column(drawn, "/policy/values", "gaps.RegionsDrawn:high")[-1], hi[order, 0])
+    np.testing.assert_array_equal(column(drawn, "/policy/values", "gaps.RegionsDrawn:value")[-1],
+                                  result.policy.theta[order, 0])
+    # 1-D state: the piecewise-constant curve of the action means (two points per region), on a canvas whose
+    # y-range is fitted to the curve: its lowest and highest points sit inside the frame, near its edges.
+    curve = np.array(column(table(rrd, "/policy/curve"), "/policy/curve", "LineStrips2D:strips")[-1][0])
     assert curve.shape == (2 * final.n_regions, 2)
-    order = np.argsort(low[:, 0])
-    np.testing.assert_array_equal(curve[:, 1], np.repeat(result.policy.theta[order, 0], 2).astype(np.float32))
+    theta = np.repeat(result.policy.theta[order, 0], 2)
+    xs, ys = curve[:, 0], curve[:, 1]
+    assert xs[0] == 0 and abs(xs[-1] - 1.6) < 1e-6 and (np.diff(xs) >= 0).all()  # state on x, across the canvas
+    assert 0 < ys.min() < 0.2 and 0.8 < ys.max() < 1.0  # fitted: the extreme means sit near the frame's edges
+    # y grows downwards: the canvas y is a decreasing affine map of the mean
+    np.testing.assert_allclose(ys, ys[0] + (theta - theta[0]) * (ys.max() - ys.min()) / -(theta.max() - theta.min()),
+                               atol=1e-5)
 
 
 def test_expansions_appear_at_the_recorded_iterations(lqr1d):
@@ -141,18 +153,26 @@ def test_expansions_appear_at_the_recorded_iterations(lqr1d):
 def test_split_search_candidates_and_angles(lqr1d):
     _, mcap, rrd = lqr1d
     searches = [e for e in read_recording(mcap).events if type(e).__name__ == "SplitSearched"]
-    t = table(rrd, "/search/plot/candidates", index="search")
+    t = table(rrd, "/search/values", index="search")
     assert t.column("search").to_pylist() == list(range(len(searches)))
     last = searches[-1].result
-    valid = column(t, "/search/plot/candidates", "gaps.SplitCandidates:valid")[-1]
+    valid = column(t, "/search/values", "gaps.SplitCandidates:valid")[-1]
     assert valid == last.test.valid.tolist()
-    pts = np.array(column(t, "/search/plot/candidates", "Points2D:positions")[-1])
-    np.testing.assert_array_equal(pts[:, 0], last.thresholds.astype(np.float32))
-    colors = column(t, "/search/plot/candidates", "Points2D:colors")[-1]
-    assert len(set(c for c, v in zip(colors, valid) if v)) == 1  # one colour for every valid candidate
-    angles = table(rrd, "/search/angles", index="search")
-    bars = column(angles, "/search/angles", "BarChart:values")
-    assert sum(bars[-1][0]["buffer"]) == np.isfinite(last.chosen_angles).sum()
+    assert column(t, "/search/values", "gaps.SplitCandidates:threshold")[-1] == last.thresholds.tolist()
+    pts = np.array(column(table(rrd, "/search/candidates", index="search"), "/search/candidates", "Points2D:positions")[-1])
+    # x: the thresholds in the search canvas's order; y: valid and tested candidates above the strip of untested ones
+    assert np.array_equal(np.argsort(pts[:, 0], kind="stable"), np.argsort(last.thresholds.astype(np.float32), kind="stable"))
+    tested = last.test.n_angles >= searches[-1].settings.min_angles
+    if tested.any() and (~tested).any():
+        assert pts[tested, 1].max() < pts[~tested, 1].min()  # (y grows downwards)
+    colors = column(table(rrd, "/search/candidates", index="search"), "/search/candidates", "Points2D:colors")[-1]
+    assert len(set(c for c, v in zip(colors, valid) if v)) <= 1  # one colour for every valid candidate
+    title = column(table(rrd, "/search/title", index="search"), "/search/title", "Points2D:labels")[-1]
+    assert title[0].startswith(f"search {len(searches) - 1}, iteration {searches[-1].iteration}, region {last.region}:")
+    angles = table(rrd, "/search_angles/bars", index="search")
+    bars = column(angles, "/search_angles/bars", "BarChart:values")
+    expected = last.chosen_angles if last.found else last.test.mean_angle[tested]
+    assert sum(bars[-1][0]["buffer"]) == np.isfinite(expected).sum()
 
 
 def test_rerun_rrd_verify_accepts_the_files(lqr1d, lqr2d, tmp_path):
@@ -195,18 +215,32 @@ def test_to_rerun_on_the_committed_sample(tmp_path):
 def test_two_dimensional_partition_boxes(lqr2d):
     result, mcap, rrd = lqr2d
     assert result.policy.n_regions > 1
-    boxes = table(rrd, "/state/plot/regions")
-    centers = np.array(column(boxes, "/state/plot/regions", "Boxes2D:centers")[-1])
-    half = np.array(column(boxes, "/state/plot/regions", "Boxes2D:half_sizes")[-1])
+    drawn = table(rrd, "/state/values")
     low, high = result.policy.partition.boxes()
     events = read_recording(mcap).iterations
-    visited = np.concatenate([e.batch.states[:, :-1][e.batch.alive].astype(np.float32) for e in events])
+    visited = np.concatenate([e.batch.states[:, :-1][e.batch.alive] for e in events])
     lo, hi = clipped_boxes(low, high, visited.min(axis=0), visited.max(axis=0))
-    np.testing.assert_allclose(centers - half, lo, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(centers + half, hi, rtol=1e-5, atol=1e-5)
-    colors = column(boxes, "/state/plot/regions", "Boxes2D:colors")[-1]
-    assert len(colors) == result.policy.n_regions
-    strips = column(table(rrd, "/state/plot/trajectories"), "/state/plot/trajectories", "LineStrips2D:strips")[-1]
+    m = result.policy.n_regions
+    np.testing.assert_array_equal(np.reshape(column(drawn, "/state/values", "gaps.RegionsDrawn:low")[-1], (m, 2)), lo)
+    np.testing.assert_array_equal(np.reshape(column(drawn, "/state/values", "gaps.RegionsDrawn:high")[-1], (m, 2)), hi)
+    # the fill colour is by the action norm by default (dA = 2)
+    np.testing.assert_allclose(column(drawn, "/state/values", "gaps.RegionsDrawn:value")[-1],
+                               np.linalg.norm(result.policy.theta, axis=1))
+    # the fill image holds region m + 1 where the canvas shows region m: check at each box's centre
+    fill = table(rrd, "/state/fill")
+    image = column(fill, "/state/fill", "SegmentationImage:buffer")[-1][0]
+    fmt = column(fill, "/state/fill", "SegmentationImage:format")[-1][0]
+    ids = np.frombuffer(bytes(image), np.uint8).reshape(fmt["height"], fmt["width"])
+    canvas = Canvas((lo[:, 0].min(), hi[:, 0].max()), (lo[:, 1].min(), hi[:, 1].max()))
+    centre = (lo + hi) / 2
+    cols = np.clip((canvas.cx(centre[:, 0]) / 1.6 * fmt["width"]).astype(int), 0, fmt["width"] - 1)
+    rows = np.clip((canvas.cy(centre[:, 1]) * fmt["height"]).astype(int), 0, fmt["height"] - 1)
+    wide = (hi - lo)[:, 0] > 4 * (hi[:, 0].max() - lo[:, 0].min()) / fmt["width"]
+    tall = (hi - lo)[:, 1] > 4 * (hi[:, 1].max() - lo[:, 1].min()) / fmt["height"]
+    big = wide & tall
+    assert big.any()
+    np.testing.assert_array_equal(ids[rows[big], cols[big]], np.arange(m)[big] + 1)
+    strips = column(table(rrd, "/trajectories/states"), "/trajectories/states", "LineStrips2D:strips")[-1]
     assert len(strips) == 10 and all(len(s) == 11 for s in strips)  # H = 10 steps + the final state
 
 
@@ -214,23 +248,36 @@ def test_higher_dimensions_project_on_two_axes_with_finite_clipped_boxes(tmp_pat
     mcap, rrd = tmp_path / "r.mcap", tmp_path / "r.rrd"
     result = train(Config(env="lqr3d", algo="gaps", iterations=30, max_epoch_iterations=10, expansion_retries=5, seed=1),
                    Tee(McapRecorder(mcap), RerunRecorder(rrd, projection=(2, 0), trajectories=3, trajectory_points=4)))
-    boxes = table(rrd, "/state/plot/regions")
-    centers = np.array(column(boxes, "/state/plot/regions", "Boxes2D:centers")[-1])
-    half = np.array(column(boxes, "/state/plot/regions", "Boxes2D:half_sizes")[-1])
-    assert centers.shape == (result.policy.n_regions, 2) and np.isfinite(centers).all() and np.isfinite(half).all()
+    m = result.policy.n_regions
+    drawn = table(rrd, "/state/values")
+    low = np.reshape(column(drawn, "/state/values", "gaps.RegionsDrawn:low")[-1], (m, 2))
+    high = np.reshape(column(drawn, "/state/values", "gaps.RegionsDrawn:high")[-1], (m, 2))
+    assert np.isfinite(low).all() and np.isfinite(high).all()
     visited = np.concatenate([e.batch.states[:, :-1][e.batch.alive][:, [2, 0]] for e in read_recording(mcap).iterations])
-    assert (centers - half >= visited.min(axis=0) - 1e-5).all() and (centers + half <= visited.max(axis=0) + 1e-5).all()
-    strips = column(table(rrd, "/state/plot/trajectories"), "/state/plot/trajectories", "LineStrips2D:strips")[-1]
+    assert (low >= visited.min(axis=0)).all() and (high <= visited.max(axis=0)).all()
+    boxes = table(rrd, "/state/regions")
+    centers = np.array(column(boxes, "/state/regions", "Boxes2D:centers")[-1])
+    half = np.array(column(boxes, "/state/regions", "Boxes2D:half_sizes")[-1])
+    assert centers.shape == (m, 2) and (centers - half >= -1e-5).all() and (centers + half <= [1.6 + 1e-5, 1 + 1e-5]).all()
+    strips = column(table(rrd, "/trajectories/states"), "/trajectories/states", "LineStrips2D:strips")[-1]
     assert len(strips) == 3 and all(len(s) == 5 for s in strips)  # stride 3 over 11 states, last state kept
 
 
-def test_gpomdp_linear_policy(tmp_path):
+def test_gpomdp_linear_policy_and_the_exact_optimum(tmp_path):
     rrd = tmp_path / "g.rrd"
     result = train(Config(env="lqr1d", algo="gpomdp", iterations=5), RerunRecorder(rrd))
     t = table(rrd, "/metrics/J")
     assert [v[0] for v in column(t, "/metrics/J", "Scalars:scalars")] == list(result.J)
-    curve = np.array(column(table(rrd, "/state/plot/policy"), "/state/plot/policy", "LineStrips2D:strips")[-1][0])
-    np.testing.assert_allclose(curve[:, 1], result.policy.K[0, 0] * curve[:, 0], rtol=1e-5)
+    # a = K s: a straight line through the canvas, falling when K < 0 (y grows downwards)
+    curve = np.array(column(table(rrd, "/policy/curve"), "/policy/curve", "LineStrips2D:strips")[-1][0])
+    assert curve.shape == (2, 2) and (curve[1, 1] > curve[0, 1]) == (result.policy.K[0, 0] < 0)
+    # J* of the best linear policy, exactly, on every iteration; the band is J +- 2 standard errors
+    c = result.config
+    j_star = best_linear_policy(make_env("lqr1d"), c.sigma, c.horizon, c.gamma)[1]
+    assert [v[0] for v in column(table(rrd, "/metrics/J_star"), "/metrics/J_star", "Scalars:scalars")] == [j_star] * 5
+    se = [v[0] for v in column(table(rrd, "/metrics/J_stderr"), "/metrics/J_stderr", "Scalars:scalars")]
+    upper = [v[0] for v in column(table(rrd, "/metrics/J_band/upper"), "/metrics/J_band/upper", "Scalars:scalars")]
+    np.testing.assert_allclose(upper, result.J + 2 * np.array(se))
     assert rrd_verify(rrd).returncode == 0
 
 
@@ -247,7 +294,7 @@ def test_blueprint_is_in_the_file(lqr1d):
     reader = rc.RrdReader(lqr1d[2])
     assert len(reader.blueprints()) == 1
     entities = {c.entity_path for c in reader.stream(store=reader.blueprints()[0])}
-    assert "/time_panel" in entities and sum(e.startswith("/view/") and e.count("/") == 2 for e in entities) >= 8
+    assert "/time_panel" in entities and sum(e.startswith("/view/") and e.count("/") == 2 for e in entities) >= 11
 
 
 def test_view_resolves_runs_and_needs_a_display(lqr1d, tmp_path, monkeypatch, capsys):
@@ -263,12 +310,20 @@ def test_view_resolves_runs_and_needs_a_display(lqr1d, tmp_path, monkeypatch, ca
     assert view(tmp_path / "missing.mcap", web=True) == 2
 
 
-def test_view_web_serves_the_viewer_on_localhost(lqr1d):
+def test_view_web_serves_the_viewer_and_the_file_on_localhost(lqr1d):
     rrd = lqr1d[2]
-    wp, gp = _free_port(0), _free_port(0)
-    assert web_url(wp, gp) == f"http://127.0.0.1:{wp}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{gp}%2Fproxy"
-    process = subprocess.Popen(web_command(rrd, wp, gp), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=CLI_ENV)
+    wp, dp = _free_port(0), _free_port(0)
+    data = data_url(rrd, dp)
+    assert data == f"http://127.0.0.1:{dp}/lqr1d.rrd"
+    assert web_url(wp, data) == f"http://127.0.0.1:{wp}/?url=http%3A%2F%2F127.0.0.1%3A{dp}%2Flqr1d.rrd"
+    server = serve_rrd(rrd, dp)
+    process = subprocess.Popen(web_command(wp, data), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=CLI_ENV)
     try:
+        # the file, byte for byte, with the header the viewer page needs; nothing else is served
+        with urllib.request.urlopen(data, timeout=10) as r:
+            assert r.read() == rrd.read_bytes() and r.headers["Access-Control-Allow-Origin"] == "*"
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(f"http://127.0.0.1:{dp}/other.rrd", timeout=10)
         deadline, page = time.monotonic() + 30, ""
         while time.monotonic() < deadline and not page:
             try:
@@ -279,3 +334,51 @@ def test_view_web_serves_the_viewer_on_localhost(lqr1d):
     finally:
         process.terminate()
         process.wait(timeout=10)
+        server.shutdown()
+        server.server_close()
+
+
+def test_frames_round_trip_numbers_only():
+    import io
+
+    buffer = io.BytesIO()
+    write_frame(buffer, "draw", {"iteration": 3, "J": "nan", "lo": np.array([1.5, -2.0]), "ok": np.array([True, False]),
+                                 "ids": np.arange(6, dtype=np.int32).reshape(2, 3)})
+    buffer.seek(0)
+    kind, f = read_frame(buffer)
+    assert kind == "draw" and f["iteration"] == 3 and math.isnan(float(f["J"]))
+    np.testing.assert_array_equal(f["lo"], [1.5, -2.0])
+    assert f["ids"].shape == (2, 3) and f["ids"].dtype == np.int32 and f["ok"].tolist() == [True, False]
+    assert read_frame(buffer) is None  # the end of the stream
+    buffer = io.BytesIO()
+    write_frame(buffer, "x", {"a": np.array(["text"])})  # only numbers and booleans travel as arrays
+    buffer.seek(0)
+    with pytest.raises(ValueError):
+        read_frame(buffer)
+
+
+def test_ticks_are_round_and_inside_the_range():
+    ticks, step = nice_ticks(-5.3, 5.25)
+    assert step == 2 and ticks.tolist() == [-4.0, -2.0, 0.0, 2.0, 4.0]
+    assert [tick_label(v, step) for v in ticks] == ["-4", "-2", "0", "2", "4"]
+    ticks, step = nice_ticks(-5.3, 5.25, 4)
+    assert step == 2.5 and [tick_label(v, step) for v in ticks] == ["-5.0", "-2.5", "0", "2.5", "5.0"]
+    ticks, step = nice_ticks(0.0412, 0.0538)
+    assert step == 0.0025 and ticks[0] >= 0.0412 and ticks[-1] <= 0.0538 and len(ticks) == 5
+    assert tick_label(0.045, step) == "0.0450" and tick_label(0.0475, step) == "0.0475"
+    c = Canvas((-2.0, 2.0), (0.0, 1.0))
+    np.testing.assert_allclose(c.xy(np.array([[-2.0, 1.0], [2.0, 0.0]])), [[0.0, 0.0], [1.6, 1.0]])
+
+
+def test_config_strings_are_not_quoted(lqr1d):
+    props = rc.RrdReader(lqr1d[2]).store().stream().collect().reader(None, contents="/__properties/**").to_arrow_table()
+    row = props.to_pylist()[0]
+    config = {k.split(":")[-1]: v for k, v in row.items() if k.startswith("property:config:gaps.Config:")}
+    assert config["env"][0] == "lqr1d" and config["algo"][0] == "gaps" and config["iterations"][0] == "60"
+    assert config["max_splits"][0] == "null"
+
+
+def test_background_writer_and_in_process_writer_hold_the_same_data(lqr1d, tmp_path):
+    _, mcap, rrd = lqr1d  # written by the child process
+    converted = to_rerun(mcap, tmp_path / "in-process.rrd", flush_seconds=None)
+    assert rows(converted) == rows(rrd)

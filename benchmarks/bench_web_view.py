@@ -1,0 +1,141 @@
+"""Load time of a run's .rrd in the Rerun web viewer (headless Chromium), and the servers' CPU after it.
+
+    .venv/bin/python benchmarks/bench_web_view.py [--iterations 1000] [--rrd RUN.rrd] [--repeats 3]
+    .venv/bin/python benchmarks/bench_web_view.py --screenshots docs/   # the docs/rerun.md screenshots
+
+Serves the file exactly as `gaps view --web` does (the `rerun` executable's static web viewer on
+127.0.0.1 plus `recorders.rerun_view.serve_rrd` for the file), opens the page in headless
+Chromium through benchmarks/web_screenshot.mjs and prints, in seconds since navigation start:
+the page's load event, the viewer's canvas shown, the .rrd received, and the view drawn (the
+viewer's last non-trivial frame before it went idle), then the CPU time the two servers used in
+the 5 s after that. Target (issue 12): a 1000-iteration lqr1d .rrd loaded and drawn within 5 s
+of page load, servers idle afterwards.
+
+Needs Debian's `chromium` and npm's `puppeteer-core` (`make web-tools`); without them it says so
+and exits 0. Without --rrd it records lqr1d GAPS (seed 0) with `gaps train` first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("CI", "1")  # the rerun executable sends no usage analytics when CI is set
+
+from recorders.rerun_view import _free_port, data_url, serve_rrd, web_command, web_url  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+SCRIPT = REPO / "benchmarks" / "web_screenshot.mjs"
+GAPS = [sys.executable, "-m", "replay.cli"]
+
+
+def tools_missing() -> str:
+    """Why the browser cannot run here ('' when it can)."""
+    if not shutil.which(os.environ.get("CHROMIUM", "chromium")) and not Path(os.environ.get("CHROMIUM", "/usr/bin/chromium")).is_file():
+        return "no chromium (apt-get install chromium, or make web-tools)"
+    if not shutil.which("node"):
+        return "no node"
+    found = [p for p in (os.environ.get("PUPPETEER_CORE"), REPO / ".web" / "node_modules" / "puppeteer-core") if p and Path(p).exists()]
+    return "" if found else "no puppeteer-core (make web-tools)"
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def open_in_browser(rrd: Path, out_png: Path, when: str | None = None, width: int = 1600, height: int = 1000,
+                    idle_seconds: float = 5.0) -> dict:
+    """Serve `rrd` as `gaps view --web` does, open it in headless Chromium, screenshot; timings and server CPU."""
+    wp, dp = _free_port(0), _free_port(0)
+    server = serve_rrd(rrd, dp)
+    data = data_url(rrd, dp)
+    page = web_url(wp, data + (f"#when={when}" if when else ""))
+    viewer = subprocess.Popen(web_command(wp, data), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)  # the static server is up well within this
+        done = subprocess.run(["node", str(SCRIPT), page, str(out_png), "--data", data, "--width", str(width),
+                               "--height", str(height)], capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise RuntimeError(f"web_screenshot.mjs failed: {done.stderr.strip()[-2000:]}")
+        result = json.loads(done.stdout.strip().splitlines()[-1])
+        # Idle once the data are sent: CPU of both servers over idle_seconds after the page has closed
+        # (the page is closed when the script returns, as a browser tab left open would not change it).
+        c0, p0 = cpu_seconds(viewer.pid), time.process_time()
+        time.sleep(idle_seconds)
+        result["viewer_server_cpu_s"] = round(cpu_seconds(viewer.pid) - c0, 3)
+        result["data_server_cpu_s"] = round(time.process_time() - p0, 3)
+        result["idle_window_s"] = idle_seconds
+        return result
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=10)
+        server.shutdown()
+        server.server_close()
+
+
+def record(folder: Path, env: str, iterations: int, extra: list[str] = ()) -> Path:
+    out = folder / f"{env}-gaps"
+    subprocess.run([*GAPS, "train", "--env", env, "--algo", "gaps", "--iterations", str(iterations), "--seed", "0",
+                    "--quiet", "--force", "--out", str(out), *extra], check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+    return out.with_suffix(".rrd")
+
+
+def screenshots(folder: Path, target: Path) -> None:
+    """The four screenshots of docs/rerun.md: lqr1d and lqr2d GAPS, last iteration and an early one."""
+    runs = {"lqr1d": record(folder, "lqr1d", 1000),
+            "lqr2d": record(folder, "lqr2d", 1000, ["--max-epoch-iterations", "50", "--expansion-retries", "20"])}
+    for env, rrd in runs.items():
+        for label, when in (("last", None), ("early", "iteration@40")):
+            png = target / f"rerun-{env}-{label}.png"
+            r = open_in_browser(rrd, png, when)
+            print(f"{png}: drawn at {r['drawn_s']} s (data received {r['data_received_s']} s)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iterations", type=int, default=1000)
+    parser.add_argument("--rrd", type=Path, help="an existing .rrd (default: record lqr1d GAPS first)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--png", type=Path, help="keep the last screenshot here")
+    parser.add_argument("--screenshots", type=Path, metavar="DIR", help="write the docs screenshots into DIR instead")
+    args = parser.parse_args()
+    missing = tools_missing()
+    if missing:
+        print(f"skipped: {missing}")
+        return
+    with tempfile.TemporaryDirectory(prefix="bench-web-") as tmp:
+        folder = Path(tmp)
+        if args.screenshots:
+            screenshots(folder, args.screenshots)
+            return
+        rrd = args.rrd or record(folder, "lqr1d", args.iterations)
+        print(f"{rrd.name}: {rrd.stat().st_size / 1e6:.2f} MB; machine load {os.getloadavg()[0]:.2f} (1-min)")
+        results = []
+        for r in range(args.repeats):
+            res = open_in_browser(rrd, args.png or folder / "shot.png")
+            results.append(res)
+            print(f"  run {r}: load event {res['load_event_s']} s, viewer canvas {res['canvas_s']} s, .rrd received "
+                  f"{res['data_received_s']} s, drawn {res['drawn_s']} s; after that in {res['idle_window_s']:.0f} s: "
+                  f"viewer server {res['viewer_server_cpu_s']} s CPU, data server {res['data_server_cpu_s']} s CPU")
+        drawn = [r["drawn_s"] for r in results if r["drawn_s"] is not None]
+        if drawn:
+            since_load = [r["drawn_s"] - r["load_event_s"] for r in results if r["drawn_s"] is not None]
+            print(f"median drawn {statistics.median(drawn):.2f} s after navigation start, "
+                  f"{statistics.median(since_load):.2f} s after the page's load event (target <= 5 s: "
+                  f"{statistics.median(since_load) / 5:.2f} of it)")
+        else:
+            print("never drawn within the timeout")
+
+
+if __name__ == "__main__":
+    main()

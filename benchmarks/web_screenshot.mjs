@@ -1,0 +1,87 @@
+// Open a Rerun web-viewer page in headless Chromium, wait until the recording has been received
+// and the view has stopped changing, and write a screenshot.  Driven by benchmarks/bench_web_view.py
+// and tests/test_rerun_web.py (skipped without Chromium); `make test` does not need it.
+//
+//   node benchmarks/web_screenshot.mjs PAGE_URL OUT.png [--data DATA_URL] [--width 1600] [--height 1000] [--timeout 90]
+//
+// Prints one JSON line, times in seconds since navigation start:
+//   load_event_s      the page's load event
+//   canvas_s          the viewer's canvas became visible (the WASM viewer is running)
+//   data_received_s   the response for DATA_URL (the .rrd) has been received in full
+//   drawn_s           the end of the last busy frame (>= 15 ms of work) before 1.5 s without one,
+//                     after both of the above
+//   frames            busy frames up to then
+// Chromium: $CHROMIUM or /usr/bin/chromium; puppeteer-core: $PUPPETEER_CORE or .web/node_modules/puppeteer-core
+// (`make web-tools` installs both).  Only 127.0.0.1 is reachable from the browser.
+import { createRequire } from "node:module";
+import path from "node:path";
+import fs from "node:fs";
+import { fileURLToPath } from "node:url";
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const candidates = [process.env.PUPPETEER_CORE, path.join(here, "..", ".web", "node_modules", "puppeteer-core")].filter(Boolean);
+const found = candidates.find((p) => fs.existsSync(p));
+if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run `make web-tools`"); process.exit(3); }
+const puppeteer = createRequire(import.meta.url)(found);
+
+const [url, out, ...rest] = process.argv.slice(2);
+const opt = { width: 1600, height: 1000, timeout: 90, data: null };
+for (let i = 0; i < rest.length; i += 2) {
+  const key = rest[i].replace(/^--/, "");
+  opt[key] = key === "data" ? rest[i + 1] : Number(rest[i + 1]);
+}
+
+const browser = await puppeteer.launch({
+  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
+  headless: true,
+  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", `--window-size=${opt.width},${opt.height}`],
+});
+const errors = [];
+let t0 = 0, loadEvent = null, dataEnd = opt.data ? null : 0, dataBytes = 0, canvas = null, drawn = null;
+const s = (t) => (t === null ? null : Math.round((t - t0)) / 1000);
+try {
+  const page = await browser.newPage();
+  await page.setViewport({ width: opt.width, height: opt.height });
+  page.on("console", (m) => { if (m.type() === "error") errors.push(m.text().slice(0, 300)); });
+  page.on("load", () => { loadEvent = performance.now(); });
+  page.on("requestfinished", async (r) => {
+    if (opt.data && r.url() === opt.data) {
+      dataEnd = performance.now();
+      try { dataBytes = (await r.response()?.buffer())?.length || 0; } catch { /* not buffered */ }
+    }
+  });
+  // Time every animation frame the viewer draws (in page time; converted with the page's clock).
+  await page.evaluateOnNewDocument(() => {
+    // A frame that takes >= 15 ms did work (ingest, layout, render); egui asks for cheap frames
+    // now and then while idle (e.g. to watch the time cursor), which do not count.
+    window.__frames = { n: 0, last: 0 };
+    const raf = window.requestAnimationFrame.bind(window);
+    window.requestAnimationFrame = (cb) => raf((t) => {
+      const start = performance.now();
+      cb(t);
+      const end = performance.now();
+      if (end - start >= 15) { window.__frames.n += 1; window.__frames.last = end; }
+    });
+  });
+  t0 = performance.now();
+  await page.goto(url, { waitUntil: "load", timeout: opt.timeout * 1000 });
+  const deadline = t0 + opt.timeout * 1000;
+  let frames = 0;
+  while (performance.now() < deadline) {
+    await new Promise((r) => setTimeout(r, 250));
+    if (canvas === null && await page.evaluate(() => document.getElementById("the_canvas_id")?.classList.contains("visible"))) {
+      canvas = performance.now();
+    }
+    if (canvas === null || dataEnd === null) continue;
+    // page clock -> this process's clock: both are monotonic; measure the offset now
+    const [pageNow, last, n] = await page.evaluate(() => [performance.now(), window.__frames.last, window.__frames.n]);
+    const idle = pageNow - last;
+    if (idle >= 1500 && performance.now() - idle > dataEnd) { drawn = performance.now() - idle; frames = n; break; }
+  }
+  await page.screenshot({ path: out });
+  console.log(JSON.stringify({ load_event_s: s(loadEvent), canvas_s: s(canvas), data_received_s: s(dataEnd),
+                               data_bytes: dataBytes, drawn_s: s(drawn), frames, console_errors: errors.slice(0, 5) }));
+} finally {
+  await browser.close();
+}

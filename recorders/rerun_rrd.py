@@ -1,0 +1,894 @@
+"""Frames -> a Rerun recording (.rrd): the data, the plot canvases and the default blueprint.
+
+Stage 2 of the Rerun view (stage 1, events -> frames, is `recorders.rerun_recorder.ViewFrames`;
+docs/rerun.md lists what is drawn). Rerun's 2-D views have no axes and keep a 1:1 aspect ratio,
+so every 2-D panel here is a *canvas*: data are mapped onto a fixed 1.6 x 1 rectangle with
+separate x and y scales, and the frame, grid, tick marks and tick labels are drawn with it.
+Series, bars and text use Rerun's own plots (time series, bar charts), which have real axes.
+
+Per-iteration rows are buffered and sent in columns (`send_columns`), one call per entity,
+every `flush_seconds` / `flush_iterations` and at the end. The Rerun SDK is imported when the
+writer is created, never at module import: `python -m recorders.rerun_rrd` is the writer
+process of `gaps train` (frames on stdin, see `rerun_recorder.write_frame`), and it starts
+reading its pipe before it imports the SDK, so the training process never waits for it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import struct
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from gaps.envs import make_env
+from gaps.lqr_exact import best_linear_policy
+
+from .mcap_recorder import git_state, package_versions
+
+APPLICATION_ID = "gaps"
+ITERATION, EPOCH, SEARCH = "iteration", "epoch", "search"
+W, H = 1.6, 1.0  # canvas size (scene units); y grows downwards in Rerun, the canvas maps data y upwards
+BOUNDS = dict(x_range=[-0.24, W + 0.05], y_range=[-0.1, H + 0.17])
+BOUNDS_LEGEND = dict(x_range=[-0.24, W + 0.3], y_range=[-0.1, H + 0.17])
+RUN_KEYS = ("command_line", "git_commit", "git_dirty")  # of the `gaps.run` metadata, shown as properties
+LABELED_REGIONS = 16  # region outlines carry "r<m>" up to this many regions
+IMAGE_SHAPE = (100, 160)  # rows, columns of the 2-D partition fill
+ANGLE_BINS = 18
+SEARCH_Y, SEARCH_BELOW = (-0.55, math.pi + 0.1), -0.3  # y range of the search canvas; where untested candidates sit
+
+# Colours (RGBA) that read on the viewer's light and dark themes.
+GREEN, RED, GREY, GOLD = (30, 160, 70, 255), (215, 60, 40, 255), (140, 140, 140, 255), (240, 170, 0, 255)
+FRAME, GRID, TRAJ = (110, 110, 110, 255), (200, 200, 200, 255), (70, 120, 190, 255)
+BAND_A, BAND_B, CURVE = (214, 228, 245, 255), (238, 238, 238, 255), (230, 110, 0, 255)
+SERIES = {  # entity -> (name in the hover, colour, line width)
+    "metrics/J": ("J (batch mean discounted return)", (20, 120, 60, 255), 1.5),
+    "metrics/J_band/upper": ("J + 2 standard errors", (150, 205, 160, 255), 0.75),
+    "metrics/J_band/lower": ("J - 2 standard errors", (150, 205, 160, 255), 0.75),
+    "metrics/J_star": ("J* of the best linear policy (exact)", (200, 40, 40, 255), 1.0),
+    "metrics/J_stderr": ("standard error of J", (120, 120, 120, 255), 1.0),
+    "metrics/grad_norm": ("|mean gradient|", (150, 90, 20, 255), 1.0),
+    "metrics/step_size": ("step size", (90, 60, 170, 255), 1.5),
+    "metrics/convergence_statistic": ("convergence statistic T", (90, 90, 90, 255), 1.0),
+    "metrics/convergence/log10_T": ("log10 T", (40, 100, 170, 255), 1.0),
+    "metrics/convergence/log10_threshold": ("log10 threshold", (200, 40, 40, 255), 1.0),
+    "size/regions": ("regions", (40, 100, 170, 255), 1.5),
+    "size/parameters": ("parameters", (230, 130, 20, 255), 1.5),
+    "split_test/alpha": ("alpha", (200, 40, 40, 255), 1.0),
+}
+POINT_SERIES = {  # entity -> (name, colour, marker size): one value per search
+    "split_test/p_min": ("smallest Rayleigh p of a search", (120, 120, 120, 255), 2.5),
+    "split_test/p_chosen": ("Rayleigh p of the chosen split", GOLD, 4.5),
+    "split_test/valid_candidates": ("valid candidates of a search", GREEN, 2.5),
+}
+SCALARS = ("metrics/J", "metrics/J_stderr", "metrics/J_band/upper", "metrics/J_band/lower", "metrics/grad_norm",
+           "metrics/step_size", "metrics/convergence_statistic", "metrics/convergence/log10_T",
+           "metrics/convergence/log10_threshold", "size/regions", "size/parameters", "metrics/J_star")
+
+
+def live_metadata(command_line: list[str] | None = None) -> dict[str, dict[str, str]]:
+    """The run metadata of a live run, as the MCAP recorder writes it (gaps.run minus config, gaps.versions)."""
+    return {
+        "gaps.run": {"command_line": " ".join(sys.argv if command_line is None else command_line), **git_state()},
+        "gaps.versions": package_versions(),
+    }
+
+
+def region_values(theta: np.ndarray, base_family: str, n_regions: int) -> np.ndarray:
+    """(M, C) what each region's policy does: Gaussian action means, or the softmax expected action index."""
+    rows = np.asarray(theta, dtype=np.float64).reshape(n_regions, -1)
+    if base_family == "softmax":
+        logits = np.concatenate([rows, np.zeros((n_regions, 1))], axis=1)
+        logits -= logits.max(axis=1, keepdims=True)
+        p = np.exp(logits)
+        p /= p.sum(axis=1, keepdims=True)
+        return (p * np.arange(p.shape[1])).sum(axis=1, keepdims=True)
+    return rows
+
+
+def clipped_boxes(low: np.ndarray, high: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Region boxes with infinite (or out-of-range) bounds clipped to the visited range [lo, hi]."""
+    return np.clip(low, lo, hi), np.clip(high, lo, hi)
+
+
+# -- frames on a pipe ---------------------------------------------------------------------------
+
+_LENGTHS = struct.Struct("<II")  # header bytes, payload bytes
+
+
+def write_frame(stream, kind: str, fields: dict) -> None:
+    """One frame: JSON header (kind, plain values, array dtypes/shapes) + the arrays' raw bytes."""
+    values, arrays, blobs = {}, [], []
+    for name, v in fields.items():
+        if isinstance(v, np.ndarray):
+            a = np.ascontiguousarray(v)
+            arrays.append([name, a.dtype.str, list(a.shape)])
+            blobs.append(a.tobytes())
+        else:
+            values[name] = v
+    header = json.dumps({"kind": kind, "values": values, "arrays": arrays}).encode()
+    payload = b"".join(blobs)
+    stream.write(_LENGTHS.pack(len(header), len(payload)) + header + payload)
+
+
+def read_frame(stream) -> tuple[str, dict] | None:
+    """The next frame, or None at the end of the stream (or at a frame cut short)."""
+    head = stream.read(_LENGTHS.size)
+    if len(head) < _LENGTHS.size:
+        return None
+    n_header, n_payload = _LENGTHS.unpack(head)
+    header, payload = stream.read(n_header), stream.read(n_payload)
+    if len(header) < n_header or len(payload) < n_payload:
+        return None
+    h = json.loads(header)
+    fields, offset = dict(h["values"]), 0
+    for name, dtype, shape in h["arrays"]:
+        dt = np.dtype(dtype)
+        if dt.kind not in "biuf":  # numbers and booleans only
+            raise ValueError(f"frame field {name}: dtype {dtype} not allowed")
+        size = dt.itemsize * math.prod(shape)
+        fields[name] = np.frombuffer(payload, dtype=dt, count=math.prod(shape), offset=offset).reshape(shape)
+        offset += size
+    return h["kind"], fields
+
+
+# -- canvas -------------------------------------------------------------------------------------
+
+def nice_ticks(lo: float, hi: float, target: int = 5) -> tuple[np.ndarray, float]:
+    """Round tick values (steps of 1, 2, 2.5 or 5 x 10^k) inside [lo, hi], and the step."""
+    span = hi - lo if hi > lo else 1.0
+    raw = span / target
+    mag = 10.0 ** math.floor(math.log10(raw))
+    step = min((s * mag for s in (1, 2, 2.5, 5, 10)), key=lambda x: abs(math.log(x / raw)))
+    first = math.ceil(lo / step - 1e-9) * step
+    ticks = first + step * np.arange(int(math.floor((hi - first) / step + 1e-9)) + 1)
+    return ticks[(ticks >= lo - 1e-12 * span) & (ticks <= hi + 1e-12 * span)], step
+
+
+def tick_label(v: float, step: float) -> str:
+    if abs(v) < step * 1e-6:
+        return "0"
+    if step >= 1e5 or step < 1e-3:
+        return f"{v:.3g}"
+    decimals = max(0, -math.floor(math.log10(step) + 1e-9)) + (1 if round(step / 10 ** math.floor(math.log10(step)), 3) == 2.5 else 0)
+    return f"{v:.{decimals}f}"
+
+
+def padded(lo: float, hi: float, pad: float = 0.04) -> tuple[float, float]:
+    """A finite, non-empty range around [lo, hi]."""
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return -1.0, 1.0
+    if hi - lo <= 1e-12 * max(1.0, abs(lo)):
+        return lo - 0.5, hi + 0.5
+    p = pad * (hi - lo)
+    return lo - p, hi + p
+
+
+class Canvas:
+    """Data (x, y) in [x0, x1] x [y0, y1] -> scene coordinates on the W x H canvas, y upwards."""
+
+    def __init__(self, xlim: tuple[float, float], ylim: tuple[float, float]) -> None:
+        self.x0, self.x1 = map(float, xlim)
+        self.y0, self.y1 = map(float, ylim)
+
+    def cx(self, x) -> np.ndarray:
+        return (np.asarray(x, np.float64) - self.x0) / (self.x1 - self.x0) * W
+
+    def cy(self, y) -> np.ndarray:
+        return (self.y1 - np.asarray(y, np.float64)) / (self.y1 - self.y0) * H
+
+    def xy(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, np.float64)
+        return np.stack([self.cx(p[:, 0]), self.cy(p[:, 1])], axis=1).astype(np.float32)
+
+    def key(self) -> tuple:
+        return (round(self.x0, 12), round(self.x1, 12), round(self.y0, 12), round(self.y1, 12))
+
+    def axes(self, xlabel: str, ylabel: str, yticks: list[tuple[float, str]] | None = None):
+        """(strips: list of (n, 2) arrays, colours, label positions (n, 2), label texts) of frame, grid and ticks."""
+        xt, xs = nice_ticks(self.x0, self.x1)
+        if yticks is None:
+            yt, ys = nice_ticks(self.y0, self.y1)
+            yticks = [(v, tick_label(v, ys)) for v in yt]
+        strips, colours, pos, text = [], [], [], []
+        for v in xt:
+            c = float(self.cx(v))
+            strips += [np.array([[c, 0.0], [c, H]]), np.array([[c, H], [c, H + 0.02]])]
+            colours += [GRID, FRAME]
+            pos.append([c, H + 0.07])
+            text.append(tick_label(v, xs))
+        for v, label in yticks:
+            c = float(self.cy(v))
+            strips += [np.array([[0.0, c], [W, c]]), np.array([[-0.02, c], [0.0, c]])]
+            colours += [GRID, FRAME]
+            pos.append([-0.11, c + 0.012])
+            text.append(label)
+        strips.append(np.array([[0, 0], [W, 0], [W, H], [0, H], [0, 0]], np.float64))
+        colours.append(FRAME)
+        pos += [[W / 2, H + 0.145], [0.0, -0.045]]
+        text += [xlabel, ylabel]
+        return strips, colours, np.array(pos, np.float32), text
+
+
+# -- colour maps --------------------------------------------------------------------------------
+
+def _lut(stops: list[tuple[int, int, int]], n: int = 256) -> np.ndarray:
+    s = np.array(stops, np.float64)
+    t = np.linspace(0, len(s) - 1, n)
+    i = np.minimum(t.astype(int), len(s) - 2)
+    rgb = s[i] + (t - i)[:, None] * (s[i + 1] - s[i])
+    return np.concatenate([rgb.round(), np.full((n, 1), 255.0)], axis=1).astype(np.uint8)
+
+
+DIVERGING = _lut([(59, 76, 192), (221, 221, 221), (180, 4, 38)])  # blue < 0 < red
+SEQUENTIAL = _lut([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)])  # viridis-like
+
+
+def colour_scale(values: np.ndarray, signed: bool) -> tuple[np.ndarray, float, float]:
+    """RGBA per value and the scale's (low, high): symmetric around 0 when signed, else [0, max]."""
+    v = np.where(np.isfinite(values), values, 0.0)
+    top = float(np.abs(v).max(initial=0.0)) or 1.0
+    if signed:
+        idx = np.rint((v / top + 1.0) / 2.0 * (len(DIVERGING) - 1)).astype(np.int64)
+        return DIVERGING[np.clip(idx, 0, len(DIVERGING) - 1)], -top, top
+    idx = np.rint(v / top * (len(SEQUENTIAL) - 1)).astype(np.int64)
+    return SEQUENTIAL[np.clip(idx, 0, len(SEQUENTIAL) - 1)], 0.0, top
+
+
+# -- buffered rows --------------------------------------------------------------------------------
+
+class Rows:
+    """Rows of one entity waiting to be sent with one `send_columns` call."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind  # "scalars", "points", "strips", "boxes"
+        self.times: list[tuple] = []
+        self.parts: dict[str, list] = {}
+
+    def add(self, times: tuple, **components) -> None:
+        self.times.append(times)
+        for name, value in components.items():
+            self.parts.setdefault(name, []).append(value)
+
+
+# -- the writer ---------------------------------------------------------------------------------
+
+class RrdWriter:
+    """Receives frames (`frame(kind, fields)`) and writes the .rrd; `close()` writes the footer."""
+
+    def __init__(self, path: str, *, metadata: dict, flush_seconds: float | None = 1.0, flush_iterations: int = 1000,
+                 recording_id: str | None = None, color_by: str | int = "norm") -> None:
+        import rerun as rr  # noqa: PLC0415 - only the process that writes the .rrd pays for the SDK
+        import rerun.blueprint as rrb  # noqa: PLC0415
+
+        self._rr, self._rrb = rr, rrb
+        self.path = path
+        self.metadata = metadata or {}
+        self.flush_seconds = math.inf if flush_seconds is None else flush_seconds
+        self.flush_iterations = flush_iterations
+        self.recording_id = recording_id
+        self.color_by = color_by
+        self._rec = None
+        self._rows: dict[str, Rows] = {}
+        self._pending_iterations = 0
+        self._last_flush = time.monotonic()
+        self._canvas_keys: dict[str, tuple] = {}
+        self._images: dict[str, bytes] = {}
+        self._scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
+        self._last_draw: dict | None = None
+        self._last_iteration = 0
+        self._last_epoch = 0
+
+    # -- frames ----------------------------------------------------------------------------------
+
+    def frame(self, kind: str, f: dict) -> None:
+        getattr(self, "_" + kind)(f)
+
+    def close(self) -> None:
+        if self._rec is None:
+            return
+        self._flush()
+        self._rec.flush()
+        self._rec.disconnect()  # writes the footer
+        self._rec = None
+
+    def _times(self, iteration: int, epoch: int, search: int | None = None) -> tuple:
+        return (int(iteration), int(epoch)) if search is None else (int(iteration), int(epoch), int(search))
+
+    def _at(self, iteration: int, epoch: int, search: int | None = None) -> None:
+        rec = self._rec
+        rec.reset_time()
+        rec.set_time(ITERATION, sequence=int(iteration))
+        rec.set_time(EPOCH, sequence=int(epoch))
+        if search is not None:
+            rec.set_time(SEARCH, sequence=int(search))
+
+    def _buffer(self, entity: str, kind: str, times: tuple, **components) -> None:
+        rows = self._rows.get(entity)
+        if rows is None or (rows.times and len(rows.times[0]) != len(times)):
+            if rows is not None:  # another index set: send what is there first
+                self._send(entity, rows)
+            rows = self._rows[entity] = Rows(kind)
+        rows.add(times, **components)
+
+    # -- start -----------------------------------------------------------------------------------
+
+    def _start(self, f: dict) -> None:
+        rr, rrb = self._rr, self._rrb
+        c = f["config"]
+        self.dS, self.dA, self.axes = f["state_dim"], f["action_dim"], f["axes"]
+        self.piecewise, self.family = f["policy_kind"] == "piecewise", f["base_family"]
+        self.iterations, self.horizon = c["iterations"], c["horizon"]
+        self.threshold = c["convergence_threshold"]
+        self.boxes = (f["low"], f["high"]) if self.piecewise else None
+        self.J_star = self._j_star(c)
+        meta = self.metadata
+        run_meta = {k: str(meta.get("gaps.run", {}).get(k, "")) for k in RUN_KEYS}
+        versions = {k: str(v) for k, v in meta.get("gaps.versions", {}).items()}
+        config_json = json.dumps(c, sort_keys=True)
+        rid = self.recording_id or str(
+            uuid.uuid5(uuid.NAMESPACE_URL, "gaps-run:" + json.dumps([config_json, run_meta, versions], sort_keys=True)))
+        # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
+        # chunking depends only on the frames (and on flush_seconds for the buffered columns).
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False,
+                                 batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
+        rec.save(self.path, default_blueprint=self._blueprint(f))
+        self._rec = rec
+        rec.send_recording_name(f"{c['env']} {c['algo']} seed {c['seed']}")
+        rec.send_property("run", _values(rr, "gaps.Run",
+            env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
+            discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
+            params_per_region=f["params_per_region"], **run_meta))
+        # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
+        # setting's type never changes between runs.
+        rec.send_property("config", _values(rr, "gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
+                                                                   for k, v in c.items()}))
+        rec.send_property("split_test", _values(rr, "gaps.SplitTest", **f["split_test"]))
+        if versions:
+            rec.send_property("versions", _values(rr, "gaps.Versions", **{k.replace("-", "_"): v for k, v in versions.items()}))
+        for entity, (name, colour, width) in SERIES.items():
+            rec.log(entity, rr.SeriesLines(names=name, colors=[colour], widths=width), static=True)
+        for entity, (name, colour, size) in POINT_SERIES.items():
+            rec.log(entity, rr.SeriesPoints(names=name, colors=[colour], marker_sizes=size), static=True)
+        rec.log("run/description", rr.TextDocument(self._description(f, run_meta, versions), media_type="text/markdown"),
+                static=True)
+        if self.dS == 1:  # the band image (one row) always covers the whole canvas
+            rec.log("policy/bands", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / 2, 1.0]), static=True)
+        if self.dS >= 2:  # the fill image always covers the whole canvas; the colour bar is fixed
+            rec.log("state/fill", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / IMAGE_SHAPE[0], 1.0]), static=True)
+            lut = (DIVERGING if self._signed() else SEQUENTIAL)[::-1][:, None, :]  # top = high
+            rec.log("state/legend/bar", rr.Transform3D(translation=[W + 0.06, 0.0, 0.0], scale=[0.05, H / len(lut), 1.0]),
+                    static=True)
+            rec.log("state/legend/bar", rr.Image(np.ascontiguousarray(np.repeat(lut, 1, axis=1)), color_model="RGBA"),
+                    static=True)
+        if self.piecewise:
+            hp = float(Canvas((0.0, 1.0), SEARCH_Y).cy(math.pi / 2))
+            rec.log("search/half_pi", rr.LineStrips2D([[[0.0, hp], [W, hp]]], colors=[GOLD], radii=-1.0), static=True)
+        self._at(0, 0)
+        rec.log("log", rr.TextLog(
+            f"run started: {c['algo']} on {f['env_name']} (dS={self.dS}, dA={self.dA}), N={c['batch']}, H={c['horizon']}, "
+            f"{c['iterations']} iterations, seed {c['seed']}", level="INFO"))
+        if self.piecewise:
+            self._log_partition(f, 0, 0)
+
+    def _j_star(self, c: dict) -> float | None:
+        """J of the best linear policy, exactly (LQR only)."""
+        if not c["env"].startswith("lqr"):
+            return None
+        try:
+            return float(best_linear_policy(make_env(c["env"]), c["sigma"], c["horizon"], c["gamma"])[1])
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+
+    def _signed(self) -> bool:
+        """Colour by a signed value (one action component) or by the norm."""
+        return self.dA == 1 or self.family == "softmax" or self.color_by != "norm"
+
+    def _colour_what(self) -> str:
+        if self.family == "softmax":
+            return "expected action index"
+        if self.dA == 1:
+            return "mean action"
+        if self.color_by == "norm":
+            return "|mean action|"
+        return f"mean action[{min(int(self.color_by), self.dA - 1)}]"
+
+    def _region_colour_values(self, values: np.ndarray) -> np.ndarray:
+        if values.shape[1] == 1:
+            return values[:, 0]
+        if self.color_by == "norm":
+            return np.linalg.norm(values, axis=1)
+        return values[:, min(int(self.color_by), values.shape[1] - 1)]
+
+    # -- blueprint -------------------------------------------------------------------------------
+
+    def _blueprint(self, f: dict):
+        rrb = self._rrb
+        c = f["config"]
+        no_legend = rrb.PlotLegend(visible=False)
+        star = ", J* of the best linear policy (red)" if self.J_star is not None else ""
+
+        def series(origin, name, contents=None, **kw):
+            return rrb.TimeSeriesView(origin=origin, contents=contents or "$origin/**", name=name, plot_legend=no_legend, **kw)
+
+        step = float(c["step_size"])
+        views = [
+            series("metrics", f"Return J ± 2 s.e. (green){star}",
+                   contents=["metrics/J", "metrics/J_band/**", "metrics/J_star"]),
+            series("metrics/grad_norm", "Gradient norm |mean gradient|"),
+            series("metrics/convergence", f"Convergence: log10 T; an expansion is tried once T <= {self.threshold:g} (red)"),
+            series("metrics/step_size", "Step size", axis_y=rrb.ScalarAxis(range=(0.0, 1.2 * step if step > 0 else 1.0))),
+            series("size", "Regions (blue) and parameters (orange)"),
+        ]
+        if self.piecewise:
+            views += [series("split_test", "Split test per search: smallest p (grey), chosen p (gold), alpha (red)",
+                             contents=["split_test/p_min", "split_test/p_chosen", "split_test/alpha"]),
+                      series("split_test/valid_candidates", "Valid candidates per search")]
+        left = rrb.Vertical(*views)
+        what = self._colour_what()
+        if self.dS == 1:
+            middle = [rrb.Spatial2DView(origin="policy", name=f"Policy now: {what} over the state (bands: regions)",
+                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS)),
+                      rrb.Spatial2DView(origin="trajectories", name="Trajectories of the batch (x: step t, y: state s)",
+                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+        else:
+            a, b = self.axes
+            middle = [rrb.Spatial2DView(origin="state", name=f"Partition now (x: s[{a}], y: s[{b}]; fill: {what})",
+                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS_LEGEND)),
+                      rrb.Spatial2DView(origin="trajectories", name=f"Trajectories of the batch (x: s[{a}], y: s[{b}])",
+                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+        right = []
+        if self.piecewise:
+            right += [rrb.Spatial2DView(origin="search", name="Latest split search: mean angle per candidate (green valid, "
+                                        "red invalid, grey below: too few angles)",
+                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.2, H + 0.17])),
+                      rrb.BarChartView(origin="search_angles", name="Angles of the latest search's chosen candidate "
+                                       "(none valid: candidates' mean angles)", plot_legend=no_legend)]
+        right += [rrb.TextLogView(origin="log", name="Log"), rrb.TextDocumentView(origin="run", name="Run")]
+        shares = [1.6, 1.0, 0.9, 0.7] if self.piecewise else [1.0, 1.0]
+        return rrb.Blueprint(
+            rrb.Horizontal(left, rrb.Vertical(*middle), rrb.Vertical(*right, row_shares=shares), column_shares=[1.2, 1.45, 1.15]),
+            rrb.TimePanel(timeline=ITERATION, play_state="following", state="collapsed"),
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+        )
+
+    @staticmethod
+    def _description(f: dict, run_meta: dict, versions: dict) -> str:
+        c = f["config"]
+        lines = [f"# {c['algo']} on {f['env_name']}, seed {c['seed']}", "",
+                 f"dS = {f['state_dim']}, dA = {f['action_dim']}, policy {f['policy_kind']} ({f['base_family']})", "",
+                 "| setting | value |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in c.items()]
+        if run_meta:
+            lines += ["", "| run | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in run_meta.items()]
+        if versions:
+            lines += ["", "| package | version |", "|---|---|"] + [f"| {k} | {v} |" for k, v in versions.items()]
+        return "\n".join(lines)
+
+    # -- iterations ------------------------------------------------------------------------------
+
+    def _iteration(self, f: dict) -> None:
+        k, epoch = f["iteration"], f["epoch"]
+        self._last_iteration, self._last_epoch = k, epoch
+        when = self._times(k, epoch)
+        J, se = _num(f["J"]), _num(f["J_stderr"])
+        T = _num(f["convergence_statistic"])
+        values = {"metrics/J": J, "metrics/J_stderr": se, "metrics/J_band/upper": J + 2 * se,
+                  "metrics/J_band/lower": J - 2 * se, "metrics/grad_norm": _num(f["grad_norm"]),
+                  "metrics/step_size": _num(f["step_size"]), "metrics/convergence_statistic": T,
+                  "metrics/convergence/log10_T": math.log10(T) if T > 0 else math.nan,
+                  "metrics/convergence/log10_threshold": math.log10(self.threshold),
+                  "size/regions": float(f["regions"]), "size/parameters": float(f["parameters"]),
+                  "metrics/J_star": self.J_star if self.J_star is not None else math.nan}
+        self._scalars.append((k, epoch, [values[e] for e in SCALARS]))
+        if f.get("failed_searches"):
+            self._at(k, f["batch_epoch"])
+            self._rec.log("log", self._rr.TextLog(
+                f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", level="WARN"))
+        self._pending_iterations += 1
+        if self._pending_iterations >= self.flush_iterations or time.monotonic() - self._last_flush >= self.flush_seconds:
+            self._flush()
+
+    def _regions_now(self, f: dict):
+        """(low, high, values (M, C)) of the policy in the frame, boxes clipped to the visited range."""
+        lo, hi = np.asarray(f["lo"], np.float64), np.asarray(f["hi"], np.float64)
+        lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
+        params = np.asarray(f["params"], np.float64)
+        if self.piecewise:
+            low, high = self.boxes
+            m = len(low)
+            values = region_values(params, self.family, m)
+            blo, bhi = clipped_boxes(low[:, self.axes], high[:, self.axes], lo, hi)
+            return blo, bhi, values, lo, hi
+        K = params.reshape(self.dA, self.dS)
+        return None, None, K, lo, hi
+
+    def _draw(self, f: dict) -> None:
+        k, epoch = f["iteration"], f["epoch"]
+        when = self._times(k, epoch)
+        blo, bhi, values, lo, hi = self._regions_now(f)
+        if self.dS == 1:
+            self._draw_policy_1d(when, blo, bhi, values, lo, hi)
+        else:
+            self._draw_partition(when, blo, bhi, values, lo, hi)
+        if "traj_points" in f:
+            self._draw_trajectories(when, f, lo, hi)
+
+    def _draw_policy_1d(self, when, blo, bhi, values, lo, hi) -> None:
+        """The action-mean curve over the state, on a y-range fitted to it, regions as shaded bands."""
+        if self.piecewise:
+            order = np.argsort(blo[:, 0], kind="stable")
+            x0, x1 = blo[order, 0], bhi[order, 0]
+            v = self._region_colour_values(values)[order]
+            xs = np.stack([x0, x1], axis=1).ravel()
+            ys = np.repeat(v, 2)
+        else:  # a = K s along the axis
+            xs = np.array([lo[0], hi[0]])
+            ys = self._region_colour_values(xs[:, None] * values[:, 0][None, :]) if self.dA > 1 else xs * values[0, 0]
+            x0, x1, order, v = xs[:1], xs[1:], np.zeros(1, np.int64), ys[:1]
+        canvas = Canvas(padded(lo[0], hi[0], 0.0), padded(float(ys.min()), float(ys.max()), 0.12))
+        # Bands: one image row stretched over the canvas, each column shaded by the region it falls in.
+        cols = IMAGE_SHAPE[1]
+        centres = canvas.x0 + (np.arange(cols) + 0.5) / cols * (canvas.x1 - canvas.x0)
+        band = np.clip(np.searchsorted(x1, centres, side="left"), 0, len(x1) - 1)
+        row = np.where((band % 2 == 0)[:, None], np.array(BAND_A[:3], np.uint8), np.array(BAND_B[:3], np.uint8))
+        self._at(*when)
+        rr = self._rr
+        key = row.tobytes()
+        if self._images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
+            self._images["policy/bands"] = key
+            self._rec.log("policy/bands", rr.Image(np.ascontiguousarray(np.stack([row, row])), color_model="RGB"))
+        self._rec.log("policy/values", _values(rr, "gaps.RegionsDrawn", low=x0, high=x1, value=v, region=order))
+        self._buffer("policy/curve", "strips", when, points=canvas.xy(np.stack([xs, ys], axis=1)),
+                     lengths=np.array([len(xs)]), colors=np.array([CURVE], np.uint8))
+        wide = (canvas.cx(x1) - canvas.cx(x0)) > 0.09
+        labels = [f"r{int(m)}" for m, w in zip(order, wide) if w] if self.piecewise and len(v) <= LABELED_REGIONS else []
+        pos = [[float((canvas.cx(a) + canvas.cx(b)) / 2), 0.04] for a, b, w in zip(x0, x1, wide) if w][:len(labels)]
+        self._buffer("policy/labels", "points", when, positions=np.array(pos, np.float32).reshape(-1, 2), labels=labels)
+        self._axes_rows("policy", when, canvas, "state s", self._colour_what())
+
+    def _draw_partition(self, when, blo, bhi, values, lo, hi) -> None:
+        canvas = Canvas(padded(lo[0], hi[0], 0.0), padded(lo[1], hi[1], 0.0))
+        if not self.piecewise:  # a linear policy: one box, filled by the action at its centre
+            blo, bhi = lo[None, :], hi[None, :]
+            values = (values @ np.zeros(self.dS))[None, :]
+        v = self._region_colour_values(values)
+        colours, vlo, vhi = colour_scale(v, self._signed())
+        # Fill: region ids painted on a small image covering the canvas (row 0 = top), drawn in the
+        # colours of an annotation context; the image changes only when the boxes or the range move.
+        rows, cols = IMAGE_SHAPE
+        ids = np.zeros((rows, cols), np.uint16 if len(v) >= 255 else np.uint8)
+        c0 = np.floor(canvas.cx(blo[:, 0]) / W * cols + 1e-9).astype(int)
+        c1 = np.ceil(canvas.cx(bhi[:, 0]) / W * cols - 1e-9).astype(int)
+        r0 = np.floor(canvas.cy(bhi[:, 1]) / H * rows + 1e-9).astype(int)
+        r1 = np.ceil(canvas.cy(blo[:, 1]) / H * rows - 1e-9).astype(int)
+        for m in range(len(v)):
+            ids[max(r0[m], 0):min(r1[m], rows), max(c0[m], 0):min(c1[m], cols)] = m + 1
+        self._at(*when)
+        rr = self._rr
+        self._rec.log("state", rr.AnnotationContext([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
+                                                     for m in range(len(v))]))
+        key = ids.tobytes()
+        if self._images.get("state/fill") != key:
+            self._images["state/fill"] = key
+            self._rec.log("state/fill", rr.SegmentationImage(ids, opacity=1.0))
+        self._rec.log("state/values", _values(rr, "gaps.RegionsDrawn", low=blo.ravel(), high=bhi.ravel(), value=v))
+        a = canvas.xy(blo)
+        b = canvas.xy(bhi)
+        centres, half = (a + b) / 2, np.abs(b - a) / 2
+        big = (half[:, 0] > 0.06) & (half[:, 1] > 0.04)  # a label fits inside
+        labels = [f"r{m}" if b else "" for m, b in enumerate(big)] if len(v) <= LABELED_REGIONS and self.piecewise else [""] * len(v)
+        self._buffer("state/regions", "boxes", when, centers=centres, half_sizes=half,
+                     colors=np.tile(np.array([FRAME], np.uint8), (len(v), 1)), labels=labels)
+        ticks = [(t, tick_label(t, step)) for t, step in [(x, nice_ticks(vlo, vhi, 4)[1]) for x in nice_ticks(vlo, vhi, 4)[0]]]
+        pos = np.array([[W + 0.2, float(H * (vhi - t) / (vhi - vlo))] for t, _ in ticks] + [[W + 0.085, -0.045]], np.float32)
+        self._buffer("state/legend/labels", "points", when, positions=pos, labels=[s for _, s in ticks] + [self._colour_what()])
+        a0, a1 = self.axes
+        self._axes_rows("state", when, canvas, f"s[{a0}]", f"s[{a1}]")
+
+    def _draw_trajectories(self, when, f: dict, lo, hi) -> None:
+        pts, t, lengths = f["traj_points"], f["traj_t"], f["traj_lengths"]
+        if self.dS == 1:
+            canvas = Canvas((0.0, float(self.horizon)), padded(lo[0], hi[0]))
+            xy = canvas.xy(np.stack([t.astype(np.float64), pts[:, 0]], axis=1))
+            self._axes_rows("trajectories", when, canvas, "step t", "state s")
+        else:
+            canvas = Canvas(padded(lo[0], hi[0], 0.0), padded(lo[1], hi[1], 0.0))
+            xy = canvas.xy(pts)
+            a0, a1 = self.axes
+            self._axes_rows("trajectories", when, canvas, f"s[{a0}]", f"s[{a1}]")
+        self._buffer("trajectories/states", "strips", when, points=xy, lengths=np.asarray(lengths),
+                     colors=np.tile(np.array([TRAJ], np.uint8), (len(lengths), 1)))
+
+    def _axes_rows(self, root: str, when, canvas: Canvas, xlabel: str, ylabel: str, yticks=None) -> None:
+        """Frame, grid, ticks and labels of a canvas, logged only when its ranges changed."""
+        key = (canvas.key(), xlabel, ylabel)
+        if self._canvas_keys.get(root) == key:
+            return
+        self._canvas_keys[root] = key
+        strips, colours, pos, text = canvas.axes(xlabel, ylabel, yticks)
+        self._buffer(f"{root}/axes/lines", "strips", when, points=np.concatenate(strips).astype(np.float32),
+                     lengths=np.array([len(s) for s in strips]), colors=np.array(colours, np.uint8))
+        self._buffer(f"{root}/axes/labels", "points", when, positions=pos, labels=text)
+
+    # -- searches and splits ---------------------------------------------------------------------
+
+    def _search(self, f: dict) -> None:
+        when = self._times(f["iteration"], f["epoch"], f["search"])
+        thresholds, valid = f["thresholds"], f["valid"].astype(bool)
+        n_angles, mean = f["n_angles"], f["mean_angle"]
+        tested = (n_angles >= f["min_angles"]) & np.isfinite(mean)
+        chosen = f["chosen"]
+        valid_p = np.where(tested, f["rayleigh_p"], np.nan)
+        p_min = float(np.nanmin(valid_p)) if np.isfinite(valid_p).any() else math.nan
+        if math.isfinite(p_min):
+            self._buffer("split_test/p_min", "scalars", when, scalars=p_min)
+        self._buffer("split_test/alpha", "scalars", when, scalars=float(f["alpha"]))
+        self._buffer("split_test/valid_candidates", "scalars", when, scalars=float(valid.sum()))
+        if chosen >= 0:
+            self._buffer("split_test/p_chosen", "scalars", when, scalars=float(f["rayleigh_p"][chosen]))
+        # The exact statistics of every candidate (float64, NaN as null), and of the search.
+        self._buffer("search/values", "dynamic", when, archetype="gaps.SplitCandidates", threshold=thresholds,
+                     n_angles=n_angles.astype(np.int64), rayleigh_p=f["rayleigh_p"], mean_angle=mean,
+                     ci_low=f["ci_low"], ci_high=f["ci_high"], valid=valid, norm_left=f["norm_left"],
+                     norm_right=f["norm_right"])
+        self._buffer("search/info", "dynamic", when, archetype="gaps.SplitSearch", region=np.array([f["region"]]),
+                     axis=np.array([f["axis"]]), attempt=np.array([f["attempt"]]), region_rank=np.array([f["region_rank"]]),
+                     chosen=np.array([chosen]))
+        # The canvas: x = threshold, y = mean angle in [0, pi]; untested/undefined candidates in a strip below 0.
+        x0, x1 = (float(thresholds.min()), float(thresholds.max())) if len(thresholds) else (0.0, 1.0)
+        canvas = Canvas(padded(x0, x1, 0.05), SEARCH_Y)
+        y = np.where(tested, np.nan_to_num(mean), SEARCH_BELOW)
+        xy = canvas.xy(np.stack([thresholds, y], axis=1))
+        colours = np.where(valid[:, None], np.array(GREEN, np.uint8),
+                           np.where(tested[:, None], np.array(RED, np.uint8), np.array(GREY, np.uint8))).astype(np.uint8)
+        self._buffer("search/candidates", "points", when, positions=xy, colors=colours, radii=np.full(len(xy), -3.5, np.float32))
+        ci = tested & np.isfinite(f["ci_low"]) & np.isfinite(f["ci_high"])
+        seg = np.stack([canvas.xy(np.stack([thresholds[ci], f["ci_low"][ci]], 1)),
+                        canvas.xy(np.stack([thresholds[ci], f["ci_high"][ci]], 1))], 1).reshape(-1, 2)
+        self._buffer("search/confidence_intervals", "strips", when, points=seg, lengths=np.full(int(ci.sum()), 2),
+                     colors=colours[ci])
+        if chosen >= 0:
+            self._buffer("search/chosen", "points", when, positions=canvas.xy(np.array([[thresholds[chosen], mean[chosen]]])),
+                         colors=np.array([GOLD], np.uint8), radii=np.array([-7.0], np.float32))
+            what = f"chosen s[{f['axis']}] <= {thresholds[chosen]:.4g}, p {f['rayleigh_p'][chosen]:.2g}"
+        else:  # an empty row: nothing chosen in this search
+            self._buffer("search/chosen", "points", when, positions=np.zeros((0, 2), np.float32),
+                         colors=np.zeros((0, 4), np.uint8), radii=np.zeros(0, np.float32))
+            what = "none chosen"
+        title = [f"search {f['search']}, iteration {f['iteration']}, region {f['region']}: {int(valid.sum())} of {len(valid)} valid",
+                 what]
+        self._buffer("search/title", "points", when, positions=np.array([[W / 2, -0.13], [W / 2, -0.05]], np.float32),
+                     labels=title)
+        yt = [(0.0, "0"), (math.pi / 4, "pi/4"), (math.pi / 2, "pi/2"), (3 * math.pi / 4, "3pi/4"), (math.pi, "pi")]
+        self._axes_rows("search", when, canvas, f"threshold on s[{f['axis']}]", "mean angle", yticks=yt)
+        # The angles: of the chosen candidate (per trajectory), or the candidates' mean angles when none is valid.
+        angles = f["chosen_angles"] if chosen >= 0 else mean[tested]
+        counts, edges = np.histogram(angles[np.isfinite(angles)], bins=ANGLE_BINS, range=(0.0, math.pi))
+        self._at(*when)  # (the SDK sends bar charts one row per call)
+        self._rec.log("search_angles/bars", self._rr.BarChart(counts.astype(np.float64), abscissa=(edges[:-1] + edges[1:]) / 2,
+                                                              widths=np.diff(edges).astype(np.float32),
+                                                              color=GOLD if chosen >= 0 else GREY))
+
+    def _split(self, f: dict) -> None:
+        self.boxes = (f["low"], f["high"])
+        self._log_partition(f, f["iteration"], f["new_epoch"])
+        self._rec.log("log", self._rr.TextLog(
+            f"iteration {f['iteration']}: split region {f['region']} at s[{f['axis']}] <= {f['threshold']:.6g} -> "
+            f"{f['n_regions']} regions (new region {f['new_region']}, epoch {f['new_epoch']})", level="INFO"))
+
+    def _log_partition(self, f: dict, iteration: int, epoch: int) -> None:
+        """The exact partition (node arrays, float64) whenever it changes."""
+        self._at(iteration, epoch)
+        self._rec.log("partition", _values(self._rr, "gaps.Partition",
+            n_regions=f["n_regions"], axis=f["tree_axis"], threshold=_nan_null(f["tree_threshold"]), left=f["tree_left"],
+            right=f["tree_right"], region=f["tree_region"], low=f["low"].ravel(), high=f["high"].ravel()))
+
+    def _finished(self, f: dict) -> None:
+        self._flush()
+        last = max(f["iterations"] - 1, 0)
+        self._at(last, f["epoch"])
+        reason = f["reason"]
+        level = "INFO" if reason == "iterations" else ("WARN" if reason == "interrupted" else "ERROR")
+        stopped = f"; expansion stopped: {f['expansion_stopped']}" if f["expansion_stopped"] else ""
+        message = f" ({f['message']})" if f["message"] else ""
+        final_J = _num(f["final_J"])
+        self._rec.log("log", self._rr.TextLog(
+            f"run finished ({reason}): {f['iterations']} iterations, {f['n_splits']} splits, final J {final_J:.6g}"
+            f"{stopped}{message}", level=level))
+        self._rec.log("run/finished", _values(self._rr, "gaps.RunFinished",
+            reason=reason, iterations=f["iterations"], n_splits=f["n_splits"], expansion_stopped=f["expansion_stopped"],
+            final_J=_nan_null(np.array([final_J])), final_params=f["final_params"], message=f["message"]))
+
+    # -- sending ---------------------------------------------------------------------------------
+
+    def _flush(self) -> None:
+        if self._scalars:
+            rr = self._rr
+            its = np.array([r[0] for r in self._scalars], np.int64)
+            epochs = np.array([r[1] for r in self._scalars], np.int64)
+            values = np.array([r[2] for r in self._scalars], np.float64)
+            for j, entity in enumerate(SCALARS):
+                ok = np.isfinite(values[:, j])  # NaN (e.g. T before its window is full): no row
+                if ok.any():
+                    self._rec.send_columns(entity, indexes=[rr.TimeColumn(ITERATION, sequence=its[ok]),
+                                                            rr.TimeColumn(EPOCH, sequence=epochs[ok])],
+                                           columns=rr.Scalars.columns(scalars=values[ok, j]))
+            self._scalars = []
+        for entity, rows in self._rows.items():
+            self._send(entity, rows)
+        self._rows = {}
+        self._pending_iterations = 0
+        self._last_flush = time.monotonic()
+
+    def _send(self, entity: str, rows: Rows) -> None:
+        if not rows.times:
+            return
+        rr = self._rr
+        t = np.array(rows.times, np.int64)
+        index = [rr.TimeColumn(ITERATION, sequence=t[:, 0]), rr.TimeColumn(EPOCH, sequence=t[:, 1])]
+        if t.shape[1] == 3:
+            index.append(rr.TimeColumn(SEARCH, sequence=t[:, 2]))
+        p = rows.parts
+        if rows.kind == "scalars":
+            columns = rr.Scalars.columns(scalars=np.array(p["scalars"], np.float64))
+        elif rows.kind == "strips":
+            n_strips = [len(x) for x in p["lengths"]]
+            columns = rr.LineStrips2D.columns(
+                strips=_strips_array(rr, np.concatenate(p["points"]).reshape(-1, 2), np.concatenate(p["lengths"])),
+                colors=np.concatenate(p["colors"]), radii=np.full(sum(n_strips), -1.0, np.float32)).partition(n_strips)
+        elif rows.kind == "points":
+            n = [len(x) for x in p["positions"]]
+            total = sum(n)
+            kw = dict(colors=np.concatenate(p["colors"]) if "colors" in p else np.tile(np.array([FRAME], np.uint8), (total, 1)),
+                      radii=np.concatenate(p["radii"]) if "radii" in p else np.zeros(total, np.float32))
+            if "labels" in p:
+                kw["labels"] = _utf8([s for x in p["labels"] for s in x])
+            columns = rr.Points2D.columns(positions=np.concatenate(p["positions"]), **kw).partition(n)
+        elif rows.kind == "dynamic":
+            names = [k for k in p if k != "archetype"]
+            n = [len(x) for x in p[names[0]]]
+            comps = {k: (_nan_null(np.concatenate(p[k])) if np.asarray(p[k][0]).dtype.kind == "f" else np.concatenate(p[k]))
+                     for k in names}
+            columns = rr.DynamicArchetype.columns(p["archetype"][0], components=comps).partition(n)
+        else:  # boxes
+            n = [len(x) for x in p["centers"]]
+            columns = rr.Boxes2D.columns(centers=np.concatenate(p["centers"]), half_sizes=np.concatenate(p["half_sizes"]),
+                                         colors=np.concatenate(p["colors"]), labels=_utf8([s for x in p["labels"] for s in x]),
+                                         radii=np.full(sum(n), -1.0, np.float32)).partition(n)
+        self._rec.send_columns(entity, indexes=index, columns=columns)
+        rows.times, rows.parts = [], {}
+
+
+def _num(x) -> float:
+    return float(x)  # "nan", "inf" strings from the frame included
+
+
+def _values(rr, archetype: str, **components):
+    """Named values under a gaps archetype: their types never collide with another archetype's same-named values."""
+    return rr.DynamicArchetype(archetype, components=components)
+
+
+def _nan_null(x: np.ndarray):
+    """A float64 arrow array with NaN as null (`rerun rrd compare` counts NaN != NaN; null == null)."""
+    import pyarrow as pa  # noqa: PLC0415
+
+    x = np.asarray(x, dtype=np.float64)
+    nan = np.isnan(x)
+    return pa.array(np.where(nan, 0.0, x), type=pa.float64(), mask=nan)  # 0 under the mask: buffers compare equal
+
+
+def _utf8(texts: list[str]):
+    import pyarrow as pa  # noqa: PLC0415
+
+    return pa.array(texts, type=pa.utf8())
+
+
+def _strips_array(rr, points: np.ndarray, lengths: np.ndarray):
+    """LineStrip2D arrow array from concatenated points and per-strip lengths (no per-strip Python work)."""
+    import pyarrow as pa  # noqa: PLC0415
+
+    dt = rr.components.LineStrip2DBatch._ARROW_DATATYPE
+    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel(), type=pa.float32())
+    inner = pa.FixedSizeListArray.from_arrays(flat, type=dt.value_type)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dt)
+
+
+# -- the writer process -------------------------------------------------------------------------
+
+class _PipeReader:
+    """A file-like reader over a pipe that a thread drains in 1 MB blocks from the start.
+
+    One block per wake-up: a thread that woke per frame would wait for the interpreter lock
+    (5 ms each time) while the main thread imports the SDK, and the trainer would block on a full pipe.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self._blocks: queue.SimpleQueue = queue.SimpleQueue()
+        self._buffer = bytearray()
+        self._eof = False
+
+        def drain() -> None:
+            try:
+                while block := os.read(fd, 1 << 20):
+                    self._blocks.put(block)
+            finally:
+                self._blocks.put(b"")
+
+        threading.Thread(target=drain, daemon=True).start()
+
+    def read(self, n: int) -> bytes:
+        while len(self._buffer) < n and not self._eof:
+            block = self._blocks.get()
+            if not block:
+                self._eof = True
+            self._buffer += block
+        out = bytes(self._buffer[:n])
+        del self._buffer[:n]
+        return out
+
+
+class _NoPandas:
+    """In the writer process only: `import pandas` fails, so pyarrow does without it (nothing here uses it)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas is not needed by the Rerun writer process")
+        return None
+
+
+def main() -> int:
+    """`python -m recorders.rerun_rrd`: frames on stdin -> the .rrd named by the first ("open") frame.
+
+    A thread drains the pipe from the start (before the SDK is imported), so the training process
+    never blocks on it. Ctrl-C goes to the whole process group: the writer ignores it and finishes
+    when its input ends (the trainer closes it, or dies), so the file always gets its footer.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:  # a background job: on a busy machine the trainer gets the CPU first, the writer catches up at the end
+        os.nice(10)
+    except (AttributeError, OSError):
+        pass
+    sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
+    stream = _PipeReader(sys.stdin.fileno())
+
+    frames: queue.SimpleQueue = queue.SimpleQueue()
+
+    def parse() -> None:  # frames are decoded as they come, ahead of the (slower) writer
+        try:
+            while (f := read_frame(stream)) is not None:
+                frames.put(f)
+        finally:
+            frames.put(None)
+
+    threading.Thread(target=parse, daemon=True).start()
+    first = frames.get()
+    if first is None or first[0] != "open":
+        print("rerun writer: no open frame on stdin", file=sys.stderr)
+        return 2
+    o = first[1]
+    metadata = o.pop("metadata") or live_metadata(o.pop("command_line"))
+    o.pop("command_line", None)
+    writer = RrdWriter(o.pop("path"), metadata=metadata, **o)
+    try:
+        while (f := frames.get()) is not None:
+            writer.frame(*f)
+    finally:
+        writer.close()
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("CI", "1")  # no usage analytics from a writer process
+    sys.exit(main())
