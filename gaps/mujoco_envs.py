@@ -28,6 +28,8 @@ Episodes that have terminated are not stepped again (their state is frozen, thei
 from __future__ import annotations
 
 import os
+import re
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +67,40 @@ def gymnasium_asset(xml: str) -> str:
     return os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", xml)
 
 
+_TOTALMASS = re.compile(r'\s+settotalmass="([^"]+)"')
+
+
+def load_model(path: str):
+    """The compiled MjModel of an XML file, as MuJoCo compiles it, without MuJoCo's side effects.
+
+    HalfCheetah's XML sets the deprecated compiler attribute `settotalmass`, for which MuJoCo
+    prints a warning and appends it to MUJOCO_LOG.TXT in the working directory. The attribute is
+    removed in memory and applied the way the warning itself says (`mj_setTotalmass` then
+    `mj_setConst` on the compiled model: the same model, tested); any other MuJoCo warning during
+    the compile becomes a Python RuntimeWarning instead of a log file.
+    """
+    import mujoco  # noqa: PLC0415 - LQR users need not load MuJoCo
+
+    with open(path) as f:
+        xml = f.read()
+    total = _TOTALMASS.search(xml)
+    messages: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        if total is None:
+            model = mujoco.MjModel.from_xml_path(path)
+        else:
+            model = mujoco.MjModel.from_xml_string(_TOTALMASS.sub("", xml, count=1))
+            mujoco.mj_setTotalmass(model, float(total.group(1)))
+            mujoco.mj_setConst(model, mujoco.MjData(model))
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    for message in messages:
+        warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
+    return model
+
+
 def default_threads() -> int:
     """All cores this process may run on."""
     try:
@@ -91,7 +127,7 @@ class MujocoBatchEnv:
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0 (0: all cores); got {threads}")
         self._mujoco = mujoco
-        self.model = mujoco.MjModel.from_xml_path(gymnasium_asset(self.task.xml))
+        self.model = load_model(gymnasium_asset(self.task.xml))
         m = self.model
         self.nq, self.nv = m.nq, m.nv
         self.state_dim = m.nq - self.task.excluded_positions + m.nv

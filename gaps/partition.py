@@ -81,6 +81,11 @@ class Partition:
         if not np.array_equal(np.sort(self.region[leaf]), np.arange(leaf.sum())):
             raise ValueError("leaf region indices are not 0..M-1")
 
+    def __repr__(self) -> str:
+        splits = [f"s[{a}] <= {t:.4g}" for a, t in zip(self.axis, self.threshold) if a >= 0]
+        shown = ", ".join(splits[:6]) + (f", ... ({len(splits)} splits)" if len(splits) > 6 else "")
+        return f"Partition({self.n_regions} regions of a {self.state_dim}-D state" + (f"; splits {shown})" if splits else ")")
+
     @property
     def n_regions(self) -> int:
         return int((self.region >= 0).sum())

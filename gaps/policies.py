@@ -85,6 +85,22 @@ class Softmax:
         return onehot - probs
 
 
+def _one_or_batch(states, dim: int) -> tuple[np.ndarray, bool]:
+    """(N, dS) states and whether one state was given: a (dS,) array (or a number when dS = 1)."""
+    s = np.asarray(states, dtype=float)
+    single = s.ndim <= 1
+    s = s.reshape(1, dim) if single else s
+    if s.ndim != 2 or s.shape[1] != dim:
+        raise ValueError(f"states must have shape ({dim},) or (N, {dim}); got {np.shape(states)}")
+    return s, single
+
+
+def _array_text(a: np.ndarray) -> str:
+    text = np.array2string(np.asarray(a), precision=4, suppress_small=True, separator=", ", threshold=12,
+                           max_line_width=10**6)
+    return " ".join(text.split())
+
+
 @dataclass(frozen=True)
 class LinearGaussian:
     """a = K s + sigma * eps, K of shape (dA, dS). The flat parameter vector is K.ravel()."""
@@ -119,6 +135,22 @@ class LinearGaussian:
 
     def mean_action(self, states: np.ndarray) -> np.ndarray:
         return states @ self.K.T
+
+    def predict(self, states, deterministic: bool = True, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Actions for one state (dS,) -> (dA,) or a batch (N, dS) -> (N, dA), as SB3's `predict`
+        (which also returns a recurrent state; this returns the actions only): the mean action
+        K s, or (deterministic=False) a draw from the policy with `rng`."""
+        s, single = _one_or_batch(states, self.K.shape[1])
+        if deterministic:
+            a = self.mean_action(s)
+        elif rng is None:
+            raise ValueError("predict(deterministic=False) needs rng, a numpy Generator")
+        else:
+            a = self.act(s, rng)[0]
+        return a[0] if single else a
+
+    def __repr__(self) -> str:
+        return f"LinearGaussian(K={_array_text(self.K)}, sigma={self.sigma:.4g})"
 
     def step_scores(self, states, actions, regions) -> np.ndarray:
         """(N, H, dA*dS): d/dK log N(a; K s, sigma^2) = ((a - K s) / sigma^2) s'."""
@@ -164,6 +196,29 @@ class PiecewisePolicy:
 
     def mean_action(self, states: np.ndarray) -> np.ndarray:
         return self.theta[self.partition.locate(states)]
+
+    def predict(self, states, deterministic: bool = True, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Actions for one state (dS,) -> (dA,) or a batch (N, dS) -> (N, dA), as SB3's `predict`
+        (which also returns a recurrent state; this returns the actions only): the region's mean
+        action (softmax: its most probable action index), or (deterministic=False) a draw with `rng`."""
+        s, single = _one_or_batch(states, self.partition.state_dim)
+        if not deterministic:
+            if rng is None:
+                raise ValueError("predict(deterministic=False) needs rng, a numpy Generator")
+            a = self.act(s, rng)[0]
+        elif self.base.kind == "softmax":
+            rows = self.theta[self.partition.locate(s)]
+            logits = np.concatenate([rows, np.zeros((len(rows), 1))], axis=1)
+            a = logits.argmax(axis=1)[:, None].astype(float)
+        else:
+            a = self.mean_action(s)
+        return a[0] if single else a
+
+    def __repr__(self) -> str:
+        p = self.partition
+        base = (f"softmax over {self.base.n_actions} actions" if self.base.kind == "softmax"
+                else f"Gaussian means (dA={self.theta.shape[1]}), sigma={self.sigma:.4g}")
+        return f"PiecewisePolicy({self.n_regions} regions of a {p.state_dim}-D state, {base}, theta={_array_text(self.theta)})"
 
     def step_scores(self, states, actions, regions) -> np.ndarray:
         """(N, H, M*P): the base score placed in the block of the region each step was in."""

@@ -2,7 +2,7 @@
 
     import replay
     run = replay.open("recordings/sample-lqr1d-gaps.mcap")
-    run.policy_at(epoch=1), run.batch(10), run.searches()
+    run.policy_at(epoch=1), run.batch(10), run.searches
     replay.recheck(run).ok
 
 See docs/replay.md.

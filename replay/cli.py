@@ -231,6 +231,9 @@ def _add_replay_parser(sub) -> None:
     p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
                 "whether the file was cut short")
     p.add_argument("run", metavar="RUN.mcap")
+    p = command("searches", "one line per recorded split search: index (the N of whatif --search N), iteration, epoch, "
+                "region, axis, candidates, tested, valid, chosen threshold, its Rayleigh p, the smallest p")
+    p.add_argument("run", metavar="RUN.mcap")
     p = command("policy", "the policy at an iteration or epoch; JSON: {iteration, sigma, regions: [{low, high, "
                 "theta}]} (null bounds are unbounded) or {iteration, sigma, K}")
     p.add_argument("run", metavar="RUN.mcap")
@@ -239,7 +242,8 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("run", metavar="RUN.mcap")
     p = command("whatif", "re-run one recorded split search with other settings")
     p.add_argument("run", metavar="RUN.mcap")
-    p.add_argument("--search", type=int, required=True, metavar="N", help="index of the search in record order (0-based)")
+    p.add_argument("--search", type=int, required=True, metavar="N",
+                   help="index of the search in record order (0-based; `gaps replay searches RUN.mcap` lists them)")
     p.add_argument("--alpha", type=float, help="significance level (default: the recorded one)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--candidates", type=int, metavar="C", help="sample C new candidates (default: the recorded ones)")
@@ -510,7 +514,7 @@ def _train(args: argparse.Namespace) -> int:
         config = Config(**values)
         resolved = config.resolved()
     except ConfigError as e:
-        print(f"gaps train: error: {e}", file=sys.stderr)
+        print(f"gaps train: error: {e} (see gaps train --help)", file=sys.stderr)
         return 2
     printer = ProgressPrinter(quiet=args.quiet)
     recorder, path, rrd_path = printer, None, None
@@ -578,7 +582,14 @@ def _run_training(command: str, config: Config, recorder, printer: ProgressPrint
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # reported by the subcommand's parser, so the hint names `gaps train --help` (or the like)
+        sub = next((a for a in parser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction)), None)
+        chooser = sub.choices.get(args.command) if sub is not None and args.command else parser
+        if args.command == "replay" and getattr(args, "replay_command", None):
+            replay_sub = next(a for a in chooser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction))
+            chooser = replay_sub.choices[args.replay_command]
+        chooser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command is None:
         parser.print_help()
         return 2

@@ -51,6 +51,7 @@ def info_dict(run) -> dict:
         "iterations_configured": c.iterations, "epochs": len(run.epochs), "expansions_at": run.expansions,
         "final_J": _finite_or_none(run.final_J),
         "parameters": int(run.params_at(run.n_iterations).size) if run.n_iterations else int(run.started.initial_params.size),
+        "searches": len(run.searches),
         "complete": run.complete, "cut_short": not run.complete, "problem": run.problem,
         "finished": run.finished.reason if run.finished else None,
         "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
@@ -81,7 +82,8 @@ def cmd_info(args) -> int:
     print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
     print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
           f"expansions at iterations: {d['expansions_at']}")
-    print(f"  final J: {d['final_J']}   parameters: {d['parameters']}")
+    print(f"  final J: {d['final_J']}   parameters: {d['parameters']}   split searches: {d['searches']} "
+          f"(list them: gaps replay searches {d['path']})")
     state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
     return 0
@@ -131,6 +133,42 @@ def cmd_recheck(args) -> int:
         if len(report.differences) > 50:
             print(f"  ... and {len(report.differences) - 50} more (use --json)")
     return 0 if report.ok else 1
+
+
+def searches_list(run) -> list[dict]:
+    """One entry per recorded split search, in record order (the N of `whatif --search N`)."""
+    out = []
+    for n, s in enumerate(run.searches):
+        r = s.result
+        tested = r.test.n_angles >= s.settings.min_angles
+        p = r.test.rayleigh_p[tested]
+        out.append({
+            "search": n, "iteration": s.iteration, "epoch": s.epoch, "attempt": s.attempt, "region": r.region,
+            "axis": r.axis, "candidates": len(r.thresholds), "tested": int(tested.sum()), "valid": int(r.test.valid.sum()),
+            "chosen_threshold": r.threshold if r.found else None,
+            "p_chosen": float(r.test.rayleigh_p[r.chosen]) if r.found else None,
+            "p_min": float(np.nanmin(p)) if np.isfinite(p).any() else None,
+        })
+    return out
+
+
+def cmd_searches(args) -> int:
+    with open_run(args.run) as run:
+        rows = searches_list(run)
+    if args.json:
+        _print_json(rows)
+        return 0
+    print(f"{'search':>6s} {'iteration':>9s} {'epoch':>5s} {'region':>6s} {'axis':>4s} {'candidates':>10s} "
+          f"{'tested':>6s} {'valid':>5s} {'chosen threshold':>16s} {'p (chosen)':>10s} {'p (min)':>9s}")
+    for r in rows:
+        chosen = "-" if r["chosen_threshold"] is None else f"{r['chosen_threshold']:.6g}"
+        p = "-" if r["p_chosen"] is None else f"{r['p_chosen']:.3g}"
+        p_min = "-" if r["p_min"] is None else f"{r['p_min']:.3g}"
+        print(f"{r['search']:6d} {r['iteration']:9d} {r['epoch']:5d} {r['region']:6d} {r['axis']:4d} {r['candidates']:10d} "
+              f"{r['tested']:6d} {r['valid']:5d} {chosen:>16s} {p:>10s} {p_min:>9s}")
+    if not rows:
+        print("no split searches recorded")
+    return 0
 
 
 def cmd_whatif(args) -> int:
@@ -215,7 +253,7 @@ def cmd_to_rerun(args) -> int:
 
 
 COMMANDS = {
-    "to-rerun": cmd_to_rerun,
+    "to-rerun": cmd_to_rerun, "searches": cmd_searches,
     "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
     "evaluate": cmd_evaluate, "diff": cmd_diff, "export": cmd_export,
 }

@@ -102,7 +102,7 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
     optimizer update and the convergence statistic. Returns the iterations where the run's
     rules called for an expansion attempt, and the recomputed iterations that have searches."""
     c = run.config
-    searched = {s.iteration for s in run.searches()}
+    searched = {s.iteration for s in run.searches}
     splits = {s.iteration: s for s in run.splits}
     test = ConvergenceTest(c.convergence_window, c.convergence_threshold)
     optimizer = make_optimizer(c.optimizer, c.step_size, len(run.started.initial_params), c.adam_beta1, c.adam_beta2,
@@ -172,7 +172,7 @@ def recheck(run: Run) -> RecheckReport:
         report.note = ("this record stores states and actions in float32, so recomputed gradients differ by "
                        "rounding: exact re-checking needs a float64 record (the default)")
     c = run.config
-    searches = run.searches()
+    searches = run.searches
     report.searches = len(searches)
     by_iteration: dict[int, list[SplitSearched]] = {}
     for s in searches:

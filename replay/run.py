@@ -35,6 +35,11 @@ class Epoch:
     partition: Partition | None
     ended_by_split: bool
 
+    def __repr__(self) -> str:
+        regions = "linear policy" if self.partition is None else f"{self.partition.n_regions} regions"
+        end = "ended by a split" if self.ended_by_split else "the last epoch"
+        return f"Epoch({self.index}: iterations {self.first_iteration}..{self.last_iteration}, {regions}, {end})"
+
 
 @dataclass(frozen=True)
 class Recomputed:
@@ -68,6 +73,10 @@ def recompute(started: RunStarted, it: IterationDone, partition: Partition | Non
 
 
 class Run:
+    """A recorded run. Data are properties (`config`, `n_iterations`, `epochs`, `expansions`,
+    `searches`, `J`, `final_J`, `complete`); questions that take an argument or compute are
+    methods (`iteration(k)`, `batch(k)`, `params_at(k)`, `policy_at(...)`, `recompute(k)`)."""
+
     def __init__(self, path: str | Path) -> None:
         try:
             self._open(Path(path))
@@ -78,6 +87,7 @@ class Run:
         self.path = path
         self._index = open_indexed(self.path)
         self._events = None
+        self._searches: list[SplitSearched] | None = None
         if self._index is not None:
             self.complete, self.problem = True, ""
             decoders = {"/run/started": codec.decode_run_started, "/split/applied": codec.decode_split_applied,
@@ -134,6 +144,12 @@ class Run:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def __repr__(self) -> str:
+        c = self.config
+        state = "complete" if self.complete else "cut short"
+        return (f"Run({self.path.name}: {c.algo} on {c.env}, seed {c.seed}, {self.n_iterations} iterations, "
+                f"{len(self.splits)} expansions, {state})")
 
     # -- structure ---------------------------------------------------------------------------
 
@@ -198,7 +214,8 @@ class Run:
     def policy_at(self, iteration: int | None = None, epoch: int | None = None):
         """The policy that collected batch `iteration` (n_iterations: the final policy), or the
         converged policy of `epoch`: the one that acted when its expansion was decided (for the
-        last epoch, the final policy)."""
+        last epoch, the final policy). A `gaps` policy: `predict(states)` (one state or a batch),
+        `act(states, rng)`, `params`, and `partition`/`theta` or `K`."""
         k = self.resolve(iteration, epoch)
         return rebuild_policy(self.started, self.params_at(k), self.partition_at(k))
 
@@ -219,16 +236,23 @@ class Run:
             raise IndexError(f"epoch {epoch} is outside 0..{len(epochs) - 1} of {self.path.name}")
         return epochs[epoch].last_iteration if epochs[epoch].ended_by_split else self.n_iterations
 
+    @property
     def searches(self) -> list[SplitSearched]:
-        """Every recorded split search, in order (completed iterations only)."""
+        """Every recorded split search, in order (completed iterations only); decoded once."""
+        if self._searches is None:
+            self._searches = self._read_searches()
+        return self._searches
+
+    def _read_searches(self) -> list[SplitSearched]:
         if self._index is None:
             found = [e for e in self._events if isinstance(e, SplitSearched)]
         else:
             found = [codec.decode_split_search(m, self.started.split_test) for _, m in self._index.messages(("/split/search",))]
         return [s for s in found if s.iteration < self.n_iterations]
 
+    @property
     def J(self) -> np.ndarray:
-        """Batch mean return of every iteration (reads every chunk)."""
+        """Batch mean return of every iteration, an array as `TrainResult.J` (from the cached `series()`)."""
         return self.series()["J"]
 
     def series(self) -> dict[str, np.ndarray]:

@@ -29,6 +29,7 @@ class WhatIf:
     result: SplitSearchResult
     flips: np.ndarray  # indices of recorded candidates whose validity flips (same candidates only)
     same_candidates: bool
+    min_angles: int = 0  # candidates with fewer usable angles are not tested
 
     def as_dict(self) -> dict:
         def side(r: SplitSearchResult) -> dict:
@@ -60,7 +61,7 @@ def whatif(
     seed: int = 0,
 ) -> WhatIf:
     """Re-run recorded search `search_index` (0-based, in record order) with changed settings."""
-    searches = run.searches()
+    searches = run.searches
     if not 0 <= search_index < len(searches):
         raise IndexError(f"search {search_index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
     if sum(x is not None and x is not False for x in (candidates, grid, all_states or None)) > 1:
@@ -103,7 +104,7 @@ def whatif(
         label = "the recorded candidates"
     same = label == "the recorded candidates"
     flips = np.flatnonzero(result.test.valid != s.result.test.valid) if same else np.zeros(0, dtype=np.int64)
-    return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same)
+    return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same, s.settings.min_angles)
 
 
 def plot_whatif(w: WhatIf, path) -> None:
@@ -113,22 +114,34 @@ def plot_whatif(w: WhatIf, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    for r, marker, name in ((w.recorded, "o", "recorded"), (w.result, "x", "what-if")):
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
+    below = -0.35  # where candidates without a defined interval are drawn: under the axis, apart from the rest
+    styles = (("recorded", w.recorded, dict(marker="o", s=46, facecolors="none", linewidths=1.3)),
+              ("what-if", w.result, dict(marker="x", s=22, linewidths=1.0)))
+    for name, r, style in styles:
         stat = r.norm_left + r.norm_right
-        colour = np.where(r.test.valid, "tab:green", "tab:gray")
-        top.scatter(r.thresholds, stat, c=colour, marker=marker, s=18, label=f"{name} ({int(r.test.valid.sum())} valid)")
-        bottom.scatter(r.thresholds, r.test.ci_low, c=colour, marker=marker, s=18)
+        tested = r.test.n_angles >= w.min_angles
+        defined = tested & np.isfinite(r.test.ci_low)
+        colour = np.where(r.test.valid, "tab:green", np.where(defined, "tab:red", "tab:gray"))
+        colour_kw = "edgecolors" if style.get("facecolors") == "none" else "c"
+        top.scatter(r.thresholds, stat, **{colour_kw: colour}, **style,
+                    label=f"{name}: {int(r.test.valid.sum())} valid, {int((~defined).sum())} untested or undefined")
+        bottom.scatter(r.thresholds[defined], r.test.ci_low[defined], **{colour_kw: colour[defined]}, **style)
+        bottom.scatter(r.thresholds[~defined], np.full(int((~defined).sum()), below), **{colour_kw: "tab:gray"}, **style)
         if r.found:
             top.axvline(r.threshold, color="tab:red" if name == "what-if" else "tab:blue", ls="--", lw=1,
                         label=f"{name} split at {r.threshold:.4g}")
     bottom.axhline(np.pi / 2, color="k", lw=0.8)
-    bottom.text(bottom.get_xlim()[0], np.pi / 2, " pi/2: valid above", va="bottom", fontsize=8)
+    bottom.axhline(below / 2, color="0.7", lw=0.6, ls=":")
+    x0 = bottom.get_xlim()[0]
+    bottom.text(x0, np.pi / 2, " pi/2: valid above", va="bottom", fontsize=8)
+    bottom.text(x0, below, f" fewer than {w.min_angles} angles, or interval undefined", va="bottom", fontsize=8, color="0.4")
+    bottom.set_ylim(below - 0.25, np.pi + 0.1)
     top.set_ylabel("||g_left|| + ||g_right||")
     bottom.set_ylabel("CI lower bound of the mean angle")
     bottom.set_xlabel(f"threshold on axis {w.axis} (region {w.region})")
-    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}  "
-                  f"(green: valid)", fontsize=9)
+    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}\n"
+                  f"green valid, red invalid, grey untested or undefined; circles recorded, crosses what-if", fontsize=9)
     top.legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)

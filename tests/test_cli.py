@@ -86,6 +86,8 @@ def test_bad_input_is_one_line_and_exit_code_2(args):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], result.stderr
+    if args[0] == "train":  # the hint names the subcommand's own help
+        assert lines[0].endswith("(see gaps train --help)"), lines[0]
     assert "Traceback" not in result.stderr
     assert result.stdout == ""
     assert list(Path.cwd().iterdir()) == []  # nothing written

@@ -338,7 +338,7 @@ def test_the_legacy_convention_matters_on_the_minigolf_record():
     run = replay.open(LEGACY_MINIGOLF)
     changed = 0
     p = run.started.params_per_region
-    for s in run.searches():
+    for s in run.searches:
         redone = run.recompute(s.iteration)
         b = redone.iteration.batch
         scores = redone.policy.step_scores(b.states[:, :-1], b.actions, b.regions)

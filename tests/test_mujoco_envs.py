@@ -11,7 +11,7 @@ import pytest
 
 from gaps import Config, ConfigError, train
 from gaps.envs import MUJOCO_ENVS, UnknownEnvironment, env_preset, make_env
-from gaps.mujoco_envs import TASKS, MujocoBatchEnv
+from gaps.mujoco_envs import TASKS, MujocoBatchEnv, gymnasium_asset, load_model
 from gaps.partition import Partition
 from gaps.policies import GaussianMean, PiecewisePolicy
 from gaps.rollout import rollout
@@ -157,3 +157,26 @@ def test_gaps_splits_in_high_dimensions(name):
     regions = result.policy.partition.locate(states)
     inside = (low[regions] < states) & (states <= high[regions])
     assert inside.all()
+
+
+def test_halfcheetah_model_is_gymnasiums_without_the_deprecation_warning_or_log_file(tmp_path, monkeypatch):
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    path = gymnasium_asset("half_cheetah.xml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any MuJoCo warning would surface as a RuntimeWarning here
+        ours = load_model(path)
+    messages = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        reference = mujoco.MjModel.from_xml_path(path)  # as gymnasium compiles it (the attribute applied)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    assert any("settotalmass" in m for m in messages)  # the warning we avoid
+    arrays = [n for n in dir(reference) if not n.startswith("_") and isinstance(getattr(reference, n), np.ndarray)]
+    assert len(arrays) > 100
+    for name in arrays:
+        np.testing.assert_array_equal(getattr(ours, name), getattr(reference, name), err_msg=name)
+    assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT

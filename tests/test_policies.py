@@ -286,3 +286,16 @@ def test_split_replicates_parameters(base):
     np.testing.assert_array_equal(a_old, a_new)
     np.testing.assert_array_equal(pol.mean_action(states), new.mean_action(states))
     assert new.with_params(new.params).theta.shape == (M + 1, P)
+
+
+def test_linear_predict_and_repr():
+    policy = LinearGaussian(np.array([[1.0, -2.0], [0.5, 0.0]]), 0.1)
+    np.testing.assert_array_equal(policy.predict([1.0, 1.0]), [-1.0, 0.5])
+    np.testing.assert_array_equal(policy.predict(np.eye(2)), [[1.0, 0.5], [-2.0, 0.0]])
+    assert repr(policy) == "LinearGaussian(K=[[ 1. , -2. ], [ 0.5, 0. ]], sigma=0.1)"
+
+
+def test_softmax_predict_is_the_most_probable_action():
+    policy = PiecewisePolicy(Partition.whole_space(1).split(0, 0, 0.5), np.array([[2.0], [-2.0]]), Softmax(2))
+    np.testing.assert_array_equal(policy.predict(np.array([[0.0], [1.0]])), [[0.0], [1.0]])
+    assert "softmax over 2 actions" in repr(policy) and "Partition(2 regions" in repr(policy.partition)

@@ -115,7 +115,7 @@ def test_policy_at_iteration_and_batch(recorded):
     np.testing.assert_array_equal(run.policy_at(iteration=400).params, iterations[-1].params_after)
     with pytest.raises(IndexError):
         run.policy_at(iteration=401)
-    np.testing.assert_array_equal(run.J(), [e.J for e in iterations])
+    np.testing.assert_array_equal(run.J, [e.J for e in iterations])
 
 
 def test_recheck_reports_tampering(tmp_path, recorded):
@@ -355,7 +355,7 @@ def test_flipped_bytes_never_escape_as_tracebacks(tmp_path, recorded):
         try:
             run = open_run(path)
             run.policy_at(iteration=run.n_iterations)
-            run.searches()
+            run.searches
             outcomes["ok"] += 1
         except RecordingError:
             outcomes["error"] += 1
@@ -380,3 +380,56 @@ def test_cut_before_the_first_iteration_and_empty_runs(tmp_path, recorded):
             np.testing.assert_array_equal(run.policy_at(epoch=0).params, run.started.initial_params)
             assert info_dict(run)["iterations"] == 0
     assert empty > 0
+
+
+def test_searches_list_and_info_count(recorded):
+    path, live = recorded
+    searched = live.of(SplitSearched)
+    listed = json.loads(gaps_cli("replay", "searches", str(path), "--json").stdout)
+    assert [r["search"] for r in listed] == list(range(len(searched)))
+    for row, s in zip(listed, searched):
+        r = s.result
+        assert (row["iteration"], row["epoch"], row["region"], row["axis"]) == (s.iteration, s.epoch, r.region, r.axis)
+        assert row["candidates"] == len(r.thresholds) and row["valid"] == int(r.test.valid.sum())
+        assert row["chosen_threshold"] == (r.threshold if r.found else None)
+        assert row["p_chosen"] == (float(r.test.rayleigh_p[r.chosen]) if r.found else None)
+    assert json.loads(gaps_cli("replay", "info", str(path), "--json").stdout)["searches"] == len(searched)
+    text = gaps_cli("replay", "searches", str(path)).stdout.splitlines()
+    assert text[0].split()[:3] == ["search", "iteration", "epoch"] and len(text) == len(searched) + 1
+    # `whatif --search N` is the search of row N
+    w = whatif(open_run(path), 3)
+    assert (w.iteration, w.region, w.axis) == (listed[3]["iteration"], listed[3]["region"], listed[3]["axis"])
+
+
+def test_run_data_are_properties_and_match_train(recorded):
+    path, live = recorded
+    run = open_run(path)
+    result_J = np.array([e.J for e in live.of(IterationDone)])
+    assert isinstance(run.J, np.ndarray) and np.array_equal(run.J, result_J)  # as TrainResult.J: an array
+    assert run.J is run.J and run.searches is run.searches  # read once
+    assert len(run.searches) == len(live.of(SplitSearched))
+    assert repr(run).startswith("Run(many.mcap: gaps on lqr1d, seed 2, 400 iterations, ")
+    e = run.epochs[1]
+    assert repr(e) == (f"Epoch(1: iterations {e.first_iteration}..{e.last_iteration}, 2 regions, "
+                       f"{'ended by a split' if e.ended_by_split else 'the last epoch'})")
+
+
+def test_policy_predict_one_state_or_a_batch(recorded):
+    path, _ = recorded
+    policy = open_run(path).policy_at(epoch=2)
+    states = np.linspace(-5, 5, 7)[:, None]
+    batch = policy.predict(states)
+    assert batch.shape == (7, 1)
+    np.testing.assert_array_equal(batch, policy.theta[policy.partition.locate(states)])
+    np.testing.assert_array_equal(policy.predict(states[2]), batch[2])  # one state (dS,) -> (dA,)
+    np.testing.assert_array_equal(policy.predict(float(states[2, 0])), batch[2])  # a number when dS = 1
+    rng = np.random.default_rng(0)
+    drawn = policy.predict(np.zeros((20000, 1)), deterministic=False, rng=rng)
+    assert abs(drawn.mean() - policy.predict(0.0)[0]) < 0.02 and abs(drawn.std() - policy.sigma) < 0.01
+    with pytest.raises(ValueError):
+        policy.predict(states, deterministic=False)  # no hidden global random state
+    with pytest.raises(ValueError):
+        policy.predict(np.zeros((3, 2)))
+    text = repr(policy)
+    assert text.startswith("PiecewisePolicy(3 regions of a 1-D state, Gaussian means (dA=1), sigma=0.3162, theta=[[")
+    assert "\n" not in text and len(text) < 200

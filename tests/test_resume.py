@@ -125,7 +125,7 @@ def test_records_without_every_batch_resume_exactly(mode, tmp_path):
     full = record(config, tmp_path / "full.mcap", record_batches=mode)
     with open_run(full) as run:
         with_batch = [k for k in range(run.n_iterations) if run.iteration(k).batch is not None]
-        assert with_batch == (sorted({s.iteration for s in run.searches()}) if mode == "searches" else [])
+        assert with_batch == (sorted({s.iteration for s in run.searches}) if mode == "searches" else [])
     ends = chunk_ends(full)
     for k in (100, 156):  # 156: a split; its batch is the tail's, when recorded
         cut = cut_copy(full, ends[k], tmp_path / f"c{k}.mcap")
