@@ -48,17 +48,21 @@ class Timed:
     """Wraps a recorder and adds up the time spent in it."""
 
     def __init__(self, inner) -> None:
-        self.inner, self.seconds = inner, 0.0
+        self.inner, self.seconds, self.closing = inner, 0.0, 0.0
 
     def record(self, event) -> None:
         t = time.perf_counter()
+        if isinstance(event, RunFinished):  # the recorder closes itself at the end of the run
+            self.inner.record(event)
+            self.closing += time.perf_counter() - t
+            return
         self.inner.record(event)
         self.seconds += time.perf_counter() - t
 
     def close(self) -> None:
         t = time.perf_counter()
         self.inner.close()
-        self.seconds += time.perf_counter() - t
+        self.closing += time.perf_counter() - t
 
 
 def children_cpu() -> float:
@@ -111,14 +115,15 @@ def ant(iterations: int, folder: str, lqr_events_start) -> None:
 
     events[0] = replace(start, state_dim=27, action_dim=8, params_per_region=8, partition=partition,
                         initial_params=np.zeros(16 * 8))
-    per_it = {}
+    per_it, closing = {}, {}
+    events.append(RunFinished("iterations", iterations, 0, "", np.zeros(16 * 8), partition, 0.0))
     for background in (True, False):
         path = os.path.join(folder, f"ant-{background}.rrd")
         rec = Timed(RerunRecorder(path, metadata={}, background=background))
         for e in events:
             rec.record(e)
         rec.close()
-        per_it[background] = rec.seconds / iterations
+        per_it[background], closing[background] = rec.seconds / iterations, rec.closing
     # The numpy part of one GAPS iteration on such a batch (no simulation).
     policy = PiecewisePolicy(partition, np.zeros((16, 8)), GaussianMean(8, 0.1))
     compute = []
@@ -136,7 +141,8 @@ def ant(iterations: int, folder: str, lqr_events_start) -> None:
     for background, label in ((True, "background writer"), (False, "in-process writer")):
         t = per_it[background]
         print(f"  recorder, {label:17s} {t * 1e3:8.3f} ms/iteration in the caller -> {t / c:6.1%} of the GAPS numpy "
-              f"compute ({c * 1e3:.1f} ms), {t / (c + sim):6.2%} with the Ant simulation anchor ({(c + sim) * 1e3:.0f} ms)")
+              f"compute ({c * 1e3:.1f} ms), {t / (c + sim):6.2%} with the Ant simulation anchor ({(c + sim) * 1e3:.0f} ms); "
+              f"at the end {closing[background]:.2f} s (the writer catching up: here nothing overlaps it)")
     print(f"  .rrd size                 {size / 1e6:8.3f} MB  ({size / iterations / 1e3:.2f} kB/iteration; "
           f"1000 iterations ~ {size / iterations * 1000 / 1e6:.0f} MB)")
 

@@ -37,16 +37,27 @@ import numpy as np
 from gaps.events import Event, IterationDone, RunFinished, RunStarted, SplitApplied, SplitSearched
 from gaps.partition import Partition
 
-from .mcap_recorder import RecordingExists
-from .rerun_rrd import RrdWriter, clipped_boxes, live_metadata, region_values, write_frame
+from gaps.envs import make_env
+from gaps.lqr_exact import best_linear_policy
+
+from .mcap_recorder import RecordingExists, git_state, package_versions
+from .rerun_rrd import RrdWriter, clipped_boxes, region_values, write_frame
 
 __all__ = ["RerunRecorder", "ViewFrames", "RecordingExists", "clipped_boxes", "live_metadata", "region_values",
-           "rerun_path_for"]
+           "rerun_path_for"]  # clipped_boxes and region_values live with the writer that draws with them
 
 
 def rerun_path_for(mcap_path: str | os.PathLike) -> Path:
     """PATH.mcap -> PATH.rrd (the view written next to the record)."""
     return Path(mcap_path).with_suffix(".rrd")
+
+
+def live_metadata(command_line: list[str] | None = None) -> dict[str, dict[str, str]]:
+    """The run metadata of a live run, as the MCAP recorder writes it (gaps.run minus config, gaps.versions)."""
+    return {
+        "gaps.run": {"command_line": " ".join(sys.argv if command_line is None else command_line), **git_state()},
+        "gaps.versions": package_versions(),
+    }
 
 
 # -- stage 1: events -> frames ------------------------------------------------------------------
@@ -106,7 +117,8 @@ class ViewFrames:
         self._hi = np.full(len(self._axes), -np.inf)
         fields = dict(config=e.config.to_dict(), env_name=e.env_name, state_dim=dS, action_dim=e.action_dim,
                       discrete_actions=e.discrete_actions, policy_kind=e.policy_kind, base_family=e.base_family,
-                      params_per_region=e.params_per_region, split_test=_plain(vars(e.split_test)), axes=self._axes.tolist())
+                      params_per_region=e.params_per_region, split_test=_plain(vars(e.split_test)), axes=self._axes.tolist(),
+                      J_star=_j_star(e.config))
         if e.partition is not None:
             fields.update(_partition_fields(e.partition, self._boxes))
         self.emit("start", fields)
@@ -184,6 +196,16 @@ class ViewFrames:
         self.emit("search", frame)
 
 
+def _j_star(c) -> float | None:
+    """J of the best linear policy, exactly (LQR only): the reference line of the return plot."""
+    if not c.env.startswith("lqr"):
+        return None
+    try:
+        return float(best_linear_policy(make_env(c.env), c.sigma, c.horizon, c.gamma)[1])
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+
+
 def _partition_fields(p: Partition, boxes) -> dict:
     low, high = boxes
     return dict(n_regions=p.n_regions, tree_axis=p.axis, tree_threshold=p.threshold, tree_left=p.left,
@@ -252,14 +274,12 @@ class RerunRecorder:
         self._closed = False
         self._child = None
         self._writer = None
+        meta = metadata if metadata is not None else live_metadata(command_line)
         if background:
-            # The child finds the run's metadata itself (git state, versions) when it is not given.
             self._child = _spawn_writer()
-            write_frame(self._child.stdin, "open", {**options, "metadata": metadata,
-                                                    "command_line": list(sys.argv if command_line is None else command_line)})
+            write_frame(self._child.stdin, "open", {**options, "metadata": meta})
             emit = self._send
         else:
-            meta = metadata if metadata is not None else live_metadata(command_line)
             self._writer = RrdWriter(**options, metadata=meta)
             emit = self._writer.frame
         self._frames = ViewFrames(emit, trajectories=trajectories, trajectory_every=trajectory_every,

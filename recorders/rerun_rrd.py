@@ -7,8 +7,8 @@ separate x and y scales, and the frame, grid, tick marks and tick labels are dra
 Series, bars and text use Rerun's own plots (time series, bar charts), which have real axes.
 
 Per-iteration rows are buffered and sent in columns (`send_columns`), one call per entity,
-every `flush_seconds` / `flush_iterations` and at the end. The Rerun SDK is imported when the
-writer is created, never at module import: `python -m recorders.rerun_rrd` is the writer
+every `flush_seconds` / `flush_iterations` and at the end. This module imports neither `gaps`
+nor the Rerun SDK at module level (the SDK is imported when a writer is created): `python -m recorders.rerun_rrd` is the writer
 process of `gaps train` (frames on stdin, see `rerun_recorder.write_frame`), and it starts
 reading its pipe before it imports the SDK, so the training process never waits for it.
 """
@@ -28,10 +28,6 @@ import uuid
 
 import numpy as np
 
-from gaps.envs import make_env
-from gaps.lqr_exact import best_linear_policy
-
-from .mcap_recorder import git_state, package_versions
 
 APPLICATION_ID = "gaps"
 ITERATION, EPOCH, SEARCH = "iteration", "epoch", "search"
@@ -71,14 +67,6 @@ POINT_SERIES = {  # entity -> (name, colour, marker size): one value per search
 SCALARS = ("metrics/J", "metrics/J_stderr", "metrics/J_band/upper", "metrics/J_band/lower", "metrics/grad_norm",
            "metrics/step_size", "metrics/convergence_statistic", "metrics/convergence/log10_T",
            "metrics/convergence/log10_threshold", "size/regions", "size/parameters", "metrics/J_star")
-
-
-def live_metadata(command_line: list[str] | None = None) -> dict[str, dict[str, str]]:
-    """The run metadata of a live run, as the MCAP recorder writes it (gaps.run minus config, gaps.versions)."""
-    return {
-        "gaps.run": {"command_line": " ".join(sys.argv if command_line is None else command_line), **git_state()},
-        "gaps.versions": package_versions(),
-    }
 
 
 def region_values(theta: np.ndarray, base_family: str, n_regions: int) -> np.ndarray:
@@ -191,19 +179,22 @@ class Canvas:
     def key(self) -> tuple:
         return (round(self.x0, 12), round(self.x1, 12), round(self.y0, 12), round(self.y1, 12))
 
-    def axes(self, xlabel: str, ylabel: str, yticks: list[tuple[float, str]] | None = None):
+    def axes(self, xlabel: str, ylabel: str, yticks: list[tuple[float, str]] | None = None,
+             xticks: list[tuple[float, str]] | None = None):
         """(strips: list of (n, 2) arrays, colours, label positions (n, 2), label texts) of frame, grid and ticks."""
-        xt, xs = nice_ticks(self.x0, self.x1)
+        if xticks is None:
+            xt, xs = nice_ticks(self.x0, self.x1)
+            xticks = [(v, tick_label(v, xs)) for v in xt]
         if yticks is None:
             yt, ys = nice_ticks(self.y0, self.y1)
             yticks = [(v, tick_label(v, ys)) for v in yt]
         strips, colours, pos, text = [], [], [], []
-        for v in xt:
+        for v, label in xticks:
             c = float(self.cx(v))
             strips += [np.array([[c, 0.0], [c, H]]), np.array([[c, H], [c, H + 0.02]])]
             colours += [GRID, FRAME]
             pos.append([c, H + 0.07])
-            text.append(tick_label(v, xs))
+            text.append(label)
         for v, label in yticks:
             c = float(self.cy(v))
             strips += [np.array([[0.0, c], [W, c]]), np.array([[-0.02, c], [0.0, c]])]
@@ -328,7 +319,7 @@ class RrdWriter:
         self.iterations, self.horizon = c["iterations"], c["horizon"]
         self.threshold = c["convergence_threshold"]
         self.boxes = (f["low"], f["high"]) if self.piecewise else None
-        self.J_star = self._j_star(c)
+        self.J_star = f.get("J_star")
         meta = self.metadata
         run_meta = {k: str(meta.get("gaps.run", {}).get(k, "")) for k in RUN_KEYS}
         versions = {k: str(v) for k, v in meta.get("gaps.versions", {}).items()}
@@ -379,15 +370,6 @@ class RrdWriter:
             f"{c['iterations']} iterations, seed {c['seed']}", level="INFO"))
         if self.piecewise:
             self._log_partition(f, 0, 0)
-
-    def _j_star(self, c: dict) -> float | None:
-        """J of the best linear policy, exactly (LQR only)."""
-        if not c["env"].startswith("lqr"):
-            return None
-        try:
-            return float(best_linear_policy(make_env(c["env"]), c["sigma"], c["horizon"], c["gamma"])[1])
-        except (ValueError, np.linalg.LinAlgError):
-            return None
 
     def _signed(self) -> bool:
         """Colour by a signed value (one action component) or by the norm."""
@@ -451,8 +433,9 @@ class RrdWriter:
             right += [rrb.Spatial2DView(origin="search", name="Latest split search: mean angle per candidate (green valid, "
                                         "red invalid, grey below: too few angles)",
                                         visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.2, H + 0.17])),
-                      rrb.BarChartView(origin="search_angles", name="Angles of the latest search's chosen candidate "
-                                       "(none valid: candidates' mean angles)", plot_legend=no_legend)]
+                      rrb.Spatial2DView(origin="search_angles", name="Latest search: histogram of the chosen candidate's "
+                                        "angles (none valid: of the candidates' mean angles)",
+                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
         right += [rrb.TextLogView(origin="log", name="Log"), rrb.TextDocumentView(origin="run", name="Run")]
         shares = [1.6, 1.0, 0.9, 0.7] if self.piecewise else [1.0, 1.0]
         return rrb.Blueprint(
@@ -548,7 +531,8 @@ class RrdWriter:
         if self._images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
             self._images["policy/bands"] = key
             self._rec.log("policy/bands", rr.Image(np.ascontiguousarray(np.stack([row, row])), color_model="RGB"))
-        self._rec.log("policy/values", _values(rr, "gaps.RegionsDrawn", low=x0, high=x1, value=v, region=order))
+        self._buffer("policy/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(x0, np.float64),
+                     high=np.asarray(x1, np.float64), value=np.asarray(v, np.float64), region=np.asarray(order, np.int64))
         self._buffer("policy/curve", "strips", when, points=canvas.xy(np.stack([xs, ys], axis=1)),
                      lengths=np.array([len(xs)]), colors=np.array([CURVE], np.uint8))
         wide = (canvas.cx(x1) - canvas.cx(x0)) > 0.09
@@ -582,7 +566,8 @@ class RrdWriter:
         if self._images.get("state/fill") != key:
             self._images["state/fill"] = key
             self._rec.log("state/fill", rr.SegmentationImage(ids, opacity=1.0))
-        self._rec.log("state/values", _values(rr, "gaps.RegionsDrawn", low=blo.ravel(), high=bhi.ravel(), value=v))
+        self._buffer("state/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(blo, np.float64),
+                     high=np.asarray(bhi, np.float64), value=np.asarray(v, np.float64))
         a = canvas.xy(blo)
         b = canvas.xy(bhi)
         centres, half = (a + b) / 2, np.abs(b - a) / 2
@@ -610,13 +595,13 @@ class RrdWriter:
         self._buffer("trajectories/states", "strips", when, points=xy, lengths=np.asarray(lengths),
                      colors=np.tile(np.array([TRAJ], np.uint8), (len(lengths), 1)))
 
-    def _axes_rows(self, root: str, when, canvas: Canvas, xlabel: str, ylabel: str, yticks=None) -> None:
-        """Frame, grid, ticks and labels of a canvas, logged only when its ranges changed."""
+    def _axes_rows(self, root: str, when, canvas: Canvas, xlabel: str, ylabel: str, yticks=None, xticks=None) -> None:
+        """Frame, grid, ticks and labels of a canvas, logged only when its ranges or labels changed."""
         key = (canvas.key(), xlabel, ylabel)
         if self._canvas_keys.get(root) == key:
             return
         self._canvas_keys[root] = key
-        strips, colours, pos, text = canvas.axes(xlabel, ylabel, yticks)
+        strips, colours, pos, text = canvas.axes(xlabel, ylabel, yticks, xticks)
         self._buffer(f"{root}/axes/lines", "strips", when, points=np.concatenate(strips).astype(np.float32),
                      lengths=np.array([len(s) for s in strips]), colors=np.array(colours, np.uint8))
         self._buffer(f"{root}/axes/labels", "points", when, positions=pos, labels=text)
@@ -675,10 +660,16 @@ class RrdWriter:
         # The angles: of the chosen candidate (per trajectory), or the candidates' mean angles when none is valid.
         angles = f["chosen_angles"] if chosen >= 0 else mean[tested]
         counts, edges = np.histogram(angles[np.isfinite(angles)], bins=ANGLE_BINS, range=(0.0, math.pi))
-        self._at(*when)  # (the SDK sends bar charts one row per call)
-        self._rec.log("search_angles/bars", self._rr.BarChart(counts.astype(np.float64), abscissa=(edges[:-1] + edges[1:]) / 2,
-                                                              widths=np.diff(edges).astype(np.float32),
-                                                              color=GOLD if chosen >= 0 else GREY))
+        hist = Canvas((0.0, math.pi), (0.0, max(1.0, float(counts.max())) * 1.08))
+        step = np.stack([np.repeat(edges, 2)[1:-1], np.repeat(counts, 2)], axis=1).astype(np.float64)
+        outline = np.concatenate([[[0.0, 0.0]], step, [[math.pi, 0.0]]])
+        self._buffer("search_angles/histogram", "strips", when, points=hist.xy(outline), lengths=np.array([len(outline)]),
+                     colors=np.array([GOLD if chosen >= 0 else GREY], np.uint8))
+        self._buffer("search_angles/counts", "dynamic", when, archetype="gaps.AngleHistogram",
+                     counts=counts.astype(np.int64), low=edges[:-1], high=edges[1:])
+        what = "angles of the chosen candidate's trajectories" if chosen >= 0 else "mean angles of the candidates (none chosen)"
+        self._axes_rows("search_angles", when, hist, what, "count", xticks=[(0.0, "0"), (math.pi / 4, "pi/4"),
+                        (math.pi / 2, "pi/2"), (3 * math.pi / 4, "3pi/4"), (math.pi, "pi")])
 
     def _split(self, f: dict) -> None:
         self.boxes = (f["low"], f["high"])
@@ -758,8 +749,7 @@ class RrdWriter:
         elif rows.kind == "dynamic":
             names = [k for k in p if k != "archetype"]
             n = [len(x) for x in p[names[0]]]
-            comps = {k: (_nan_null(np.concatenate(p[k])) if np.asarray(p[k][0]).dtype.kind == "f" else np.concatenate(p[k]))
-                     for k in names}
+            comps = {k: _arrow_column(np.concatenate(p[k])) for k in names}
             columns = rr.DynamicArchetype.columns(p["archetype"][0], components=comps).partition(n)
         else:  # boxes
             n = [len(x) for x in p["centers"]]
@@ -786,6 +776,14 @@ def _nan_null(x: np.ndarray):
     x = np.asarray(x, dtype=np.float64)
     nan = np.isnan(x)
     return pa.array(np.where(nan, 0.0, x), type=pa.float64(), mask=nan)  # 0 under the mask: buffers compare equal
+
+
+def _arrow_column(a: np.ndarray):
+    """float64 with NaN as null; (n, k) arrays as n fixed-size lists of k."""
+    import pyarrow as pa  # noqa: PLC0415
+
+    flat = _nan_null(a.ravel()) if a.dtype.kind == "f" else pa.array(a.ravel())
+    return pa.FixedSizeListArray.from_arrays(flat, a.shape[1]) if a.ndim == 2 else flat
 
 
 def _utf8(texts: list[str]):
@@ -878,9 +876,7 @@ def main() -> int:
         print("rerun writer: no open frame on stdin", file=sys.stderr)
         return 2
     o = first[1]
-    metadata = o.pop("metadata") or live_metadata(o.pop("command_line"))
-    o.pop("command_line", None)
-    writer = RrdWriter(o.pop("path"), metadata=metadata, **o)
+    writer = RrdWriter(o.pop("path"), metadata=o.pop("metadata"), **o)
     try:
         while (f := frames.get()) is not None:
             writer.frame(*f)

@@ -169,10 +169,13 @@ def test_split_search_candidates_and_angles(lqr1d):
     assert len(set(c for c, v in zip(colors, valid) if v)) <= 1  # one colour for every valid candidate
     title = column(table(rrd, "/search/title", index="search"), "/search/title", "Points2D:labels")[-1]
     assert title[0].startswith(f"search {len(searches) - 1}, iteration {searches[-1].iteration}, region {last.region}:")
-    angles = table(rrd, "/search_angles/bars", index="search")
-    bars = column(angles, "/search_angles/bars", "BarChart:values")
+    hist = table(rrd, "/search_angles/counts", index="search")
+    counts = column(hist, "/search_angles/counts", "gaps.AngleHistogram:counts")[-1]
     expected = last.chosen_angles if last.found else last.test.mean_angle[tested]
-    assert sum(bars[-1][0]["buffer"]) == np.isfinite(expected).sum()
+    assert counts == np.histogram(expected[np.isfinite(expected)], bins=18, range=(0, math.pi))[0].tolist()
+    outline = column(table(rrd, "/search_angles/histogram", index="search"), "/search_angles/histogram",
+                     "LineStrips2D:strips")[-1][0]
+    assert len(outline) == 2 * 18 + 2  # a step outline of the 18 bins, closed on the axis
 
 
 def test_rerun_rrd_verify_accepts_the_files(lqr1d, lqr2d, tmp_path):
