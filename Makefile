@@ -22,7 +22,7 @@ PIP = $(PIP_ENV) $(VPY) -m pip
 
 .DEFAULT_GOAL := help
 
-.PHONY: help venv run test test-slow bench sample clean
+.PHONY: help venv run test test-slow bench sample clean web-tools
 
 help:
 	@echo "Targets:"
@@ -33,6 +33,7 @@ help:
 	@echo "  make bench      run every benchmarks/bench_*.py"
 	@echo "  make sample     regenerate the committed sample recording (recordings/$(SAMPLE).mcap)"
 	@echo "  make clean      remove $(VENV), build artefacts and caches (recordings/ is kept)"
+	@echo "  make web-tools  headless Chromium (Debian) + puppeteer-core (npm, into .web/) for benchmarks/bench_web_view.py"
 
 venv: $(STAMP)
 
@@ -71,3 +72,9 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache
 	find . -path ./recordings -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+# Only for looking at the web viewer (benchmarks/bench_web_view.py, tests/test_rerun_web.py);
+# `make test` never needs it. apt-get needs root (it is on this project's machines).
+web-tools:
+	command -v chromium >/dev/null || { apt-get update && apt-get install -y chromium; }
+	test -d .web/node_modules/puppeteer-core || npm install --prefix .web --no-save --no-package-lock puppeteer-core@24

@@ -53,18 +53,20 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def open_in_browser(rrd: Path, out_png: Path, when: str | None = None, width: int = 1600, height: int = 1000,
-                    idle_seconds: float = 5.0) -> dict:
+def open_in_browser(rrd: Path, out_png: Path, when: int | None = None, width: int = 1600, height: int = 1000,
+                    idle_seconds: float = 5.0, settle: float = 5.0) -> dict:
     """Serve `rrd` as `gaps view --web` does, open it in headless Chromium, screenshot; timings and server CPU."""
     wp, dp = _free_port(0), _free_port(0)
     server = serve_rrd(rrd, dp)
     data = data_url(rrd, dp)
-    page = web_url(wp, data + (f"#when={when}" if when else ""))
+    page = web_url(wp, data)
     viewer = subprocess.Popen(web_command(wp, data), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)  # the static server is up well within this
         done = subprocess.run(["node", str(SCRIPT), page, str(out_png), "--data", data, "--width", str(width),
-                               "--height", str(height)], capture_output=True, text=True, timeout=300)
+                               "--height", str(height), "--timeout", "180", "--settle", str(settle),
+                               *(["--time", str(when)] if when is not None else [])],
+                              capture_output=True, text=True, timeout=420)
         if done.returncode != 0:
             raise RuntimeError(f"web_screenshot.mjs failed: {done.stderr.strip()[-2000:]}")
         result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -95,10 +97,11 @@ def screenshots(folder: Path, target: Path) -> None:
     runs = {"lqr1d": record(folder, "lqr1d", 1000),
             "lqr2d": record(folder, "lqr2d", 1000, ["--max-epoch-iterations", "50", "--expansion-retries", "20"])}
     for env, rrd in runs.items():
-        for label, when in (("last", None), ("early", "iteration@40")):
+        for label, when in (("last", None), ("early", 40)):
             png = target / f"rerun-{env}-{label}.png"
-            r = open_in_browser(rrd, png, when)
-            print(f"{png}: drawn at {r['drawn_s']} s (data received {r['data_received_s']} s)")
+            r = open_in_browser(rrd, png, when, settle=20.0)  # docs pictures: give the viewer time to finish
+            print(f"{png}: drawn at {r['drawn_s']} s (data received {r['data_received_s']} s; changed in the 5 s "
+                  f"after: {r['changed_after_drawn']})")
 
 
 def main() -> None:
@@ -125,7 +128,8 @@ def main() -> None:
             res = open_in_browser(rrd, args.png or folder / "shot.png")
             results.append(res)
             print(f"  run {r}: load event {res['load_event_s']} s, viewer canvas {res['canvas_s']} s, .rrd received "
-                  f"{res['data_received_s']} s, drawn {res['drawn_s']} s; after that in {res['idle_window_s']:.0f} s: "
+                  f"{res['data_received_s']} s, drawn {res['drawn_s']} s (changed afterwards: {res['changed_after_drawn']}); "
+                  f"then in {res['idle_window_s']:.0f} s: "
                   f"viewer server {res['viewer_server_cpu_s']} s CPU, data server {res['data_server_cpu_s']} s CPU")
         drawn = [r["drawn_s"] for r in results if r["drawn_s"] is not None]
         if drawn:

@@ -3,6 +3,7 @@
 // and tests/test_rerun_web.py (skipped without Chromium); `make test` does not need it.
 //
 //   node benchmarks/web_screenshot.mjs PAGE_URL OUT.png [--data DATA_URL] [--width 1600] [--height 1000] [--timeout 90]
+//                                      [--settle 5] [--time K]   (K: scrub the time cursor to iteration K after drawing)
 //
 // Prints one JSON line, times in seconds since navigation start:
 //   load_event_s      the page's load event
@@ -11,6 +12,8 @@
 //   drawn_s           the end of the last busy frame (>= 15 ms of work) before 1.5 s without one,
 //                     after both of the above
 //   frames            busy frames up to then
+//   changed_after_drawn  whether a screenshot --settle seconds (default 5) later differs from one at drawn_s
+//                     (then drawn_s was too early); OUT.png is the later one
 // Chromium: $CHROMIUM or /usr/bin/chromium; puppeteer-core: $PUPPETEER_CORE or .web/node_modules/puppeteer-core
 // (`make web-tools` installs both).  Only 127.0.0.1 is reachable from the browser.
 import { createRequire } from "node:module";
@@ -25,7 +28,7 @@ if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run
 const puppeteer = createRequire(import.meta.url)(found);
 
 const [url, out, ...rest] = process.argv.slice(2);
-const opt = { width: 1600, height: 1000, timeout: 90, data: null };
+const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null };
 for (let i = 0; i < rest.length; i += 2) {
   const key = rest[i].replace(/^--/, "");
   opt[key] = key === "data" ? rest[i + 1] : Number(rest[i + 1]);
@@ -79,9 +82,22 @@ try {
     const idle = pageNow - last;
     if (idle >= 1500 && performance.now() - idle > dataEnd) { drawn = performance.now() - idle; frames = n; break; }
   }
-  await page.screenshot({ path: out });
+  if (opt.time !== null) {
+    // Scrub: type the iteration into the time field at the right end of the (collapsed) time panel.
+    await page.mouse.click(opt.width - 55, opt.height - 15, { clickCount: 3 });
+    await page.keyboard.press("Control+A");
+    await page.keyboard.type(String(opt.time));
+    await page.keyboard.press("Enter");
+    await page.mouse.move(opt.width / 2, opt.height / 2);
+  }
+  // Check the figure: a screenshot now and one after `settle` more seconds must be the same picture.
+  const first = await page.screenshot({ encoding: "base64" });
+  await new Promise((r) => setTimeout(r, opt.settle * 1000));
+  const second = await page.screenshot({ encoding: "base64" });
+  fs.writeFileSync(out, Buffer.from(second, "base64"));
   console.log(JSON.stringify({ load_event_s: s(loadEvent), canvas_s: s(canvas), data_received_s: s(dataEnd),
-                               data_bytes: dataBytes, drawn_s: s(drawn), frames, console_errors: errors.slice(0, 5) }));
+                               data_bytes: dataBytes, drawn_s: s(drawn), frames, changed_after_drawn: first !== second,
+                               console_errors: errors.slice(0, 5) }));
 } finally {
   await browser.close();
 }

@@ -274,6 +274,7 @@ class RerunRecorder:
         self._closed = False
         self._child = None
         self._writer = None
+        self.error = ""  # why the background writer failed ("" while it works); the .rrd is then incomplete
         meta = metadata if metadata is not None else live_metadata(command_line)
         if background:
             self._child = _spawn_writer()
@@ -287,10 +288,12 @@ class RerunRecorder:
         self.iterations_written = 0
 
     def _send(self, kind: str, fields: dict) -> None:
+        if self.error:
+            return
         try:
             write_frame(self._child.stdin, kind, fields)
-        except BrokenPipeError:
-            raise RuntimeError(f"the Rerun writer for {self.path} exited early: {self._child_error()}") from None
+        except (BrokenPipeError, OSError):  # the view is not the record: training goes on, the error is kept
+            self.error = f"the Rerun writer for {self.path} exited early: {self._child_error()}"
 
     def record(self, event: Event) -> None:
         if self._closed:
@@ -302,7 +305,8 @@ class RerunRecorder:
             self.close()
 
     def close(self) -> None:
-        """Send what is buffered and write the footer; with a child, wait for it. Called at RunFinished too."""
+        """Send what is buffered and write the footer; with a child, wait for it. Called at RunFinished too.
+        A failed background writer does not raise (the MCAP record is what matters): see `error`."""
         if self._closed:
             return
         self._closed = True
@@ -311,11 +315,11 @@ class RerunRecorder:
         if self._child is not None:
             try:
                 self._child.stdin.close()
-            except BrokenPipeError:
+            except OSError:
                 pass
             code = self._child.wait()
-            if code != 0:
-                raise RuntimeError(f"the Rerun writer for {self.path} failed (exit {code}): {self._child_error()}")
+            if code != 0 and not self.error:
+                self.error = f"the Rerun writer for {self.path} failed (exit {code}): {self._child_error()}"
 
     def _child_error(self) -> str:
         self._child.wait()

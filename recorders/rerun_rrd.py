@@ -435,7 +435,7 @@ class RrdWriter:
                                         visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.2, H + 0.17])),
                       rrb.Spatial2DView(origin="search_angles", name="Latest search: histogram of the chosen candidate's "
                                         "angles (none valid: of the candidates' mean angles)",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.1, H + 0.22]))]
         right += [rrb.TextLogView(origin="log", name="Log"), rrb.TextDocumentView(origin="run", name="Run")]
         shares = [1.6, 1.0, 0.9, 0.7] if self.piecewise else [1.0, 1.0]
         return rrb.Blueprint(
@@ -571,10 +571,13 @@ class RrdWriter:
         a = canvas.xy(blo)
         b = canvas.xy(bhi)
         centres, half = (a + b) / 2, np.abs(b - a) / 2
-        big = (half[:, 0] > 0.06) & (half[:, 1] > 0.04)  # a label fits inside
-        labels = [f"r{m}" if b else "" for m, b in enumerate(big)] if len(v) <= LABELED_REGIONS and self.piecewise else [""] * len(v)
         self._buffer("state/regions", "boxes", when, centers=centres, half_sizes=half,
-                     colors=np.tile(np.array([FRAME], np.uint8), (len(v), 1)), labels=labels)
+                     colors=np.tile(np.array([FRAME], np.uint8), (len(v), 1)), labels=[""] * len(v))
+        big = (half[:, 0] > 0.06) & (half[:, 1] > 0.04)  # "r<m>" at the centre of the boxes a label fits in
+        if not self.piecewise or len(v) > LABELED_REGIONS:
+            big[:] = False
+        self._buffer("state/labels", "points", when, positions=centres[big].reshape(-1, 2),
+                     labels=[f"r{m}" for m in np.flatnonzero(big)])
         ticks = [(t, tick_label(t, step)) for t, step in [(x, nice_ticks(vlo, vhi, 4)[1]) for x in nice_ticks(vlo, vhi, 4)[0]]]
         pos = np.array([[W + 0.2, float(H * (vhi - t) / (vhi - vlo))] for t, _ in ticks] + [[W + 0.085, -0.045]], np.float32)
         self._buffer("state/legend/labels", "points", when, positions=pos, labels=[s for _, s in ticks] + [self._colour_what()])

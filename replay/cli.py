@@ -575,7 +575,10 @@ def _run_training(command: str, config: Config, recorder, printer: ProgressPrint
     print(_summary(result, time.monotonic() - t0))
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
-    if rrd_path is not None:
+    rerun_error = next((getattr(s, "error", "") for s in sinks if isinstance(s, RerunRecorder)), "") if rrd_path else ""
+    if rerun_error:
+        print(f"  rerun view: not complete ({rerun_error}); rebuild it with: gaps replay to-rerun {path}")
+    elif rrd_path is not None:
         print(f"  rerun view: {rrd_path} ({rrd_path.stat().st_size / 1e6:.2f} MB); open it with: gaps view {rrd_path}")
     return 0
 

@@ -36,7 +36,8 @@ class Epoch:
     ended_by_split: bool
 
     def __repr__(self) -> str:
-        regions = "linear policy" if self.partition is None else f"{self.partition.n_regions} regions"
+        n = self.partition.n_regions if self.partition is not None else 0
+        regions = "linear policy" if self.partition is None else f"{n} region{'s' if n != 1 else ''}"
         end = "ended by a split" if self.ended_by_split else "the last epoch"
         return f"Epoch({self.index}: iterations {self.first_iteration}..{self.last_iteration}, {regions}, {end})"
 

@@ -4,6 +4,7 @@ against the MCAP record and the final policy; live and converted files hold the 
 from __future__ import annotations
 
 import math
+import sys
 import os
 import subprocess
 import time
@@ -385,3 +386,17 @@ def test_background_writer_and_in_process_writer_hold_the_same_data(lqr1d, tmp_p
     _, mcap, rrd = lqr1d  # written by the child process
     converted = to_rerun(mcap, tmp_path / "in-process.rrd", flush_seconds=None)
     assert rows(converted) == rows(rrd)
+
+
+def test_a_failing_background_writer_does_not_stop_training(tmp_path, monkeypatch):
+    import recorders.rerun_recorder as module
+
+    def broken():
+        return module._Child(subprocess.Popen([sys.executable, "-c", "import sys; print('no rerun here', file=sys.stderr); sys.exit(3)"],
+                                              stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+
+    monkeypatch.setattr(module, "_spawn_writer", broken)
+    recorder = RerunRecorder(tmp_path / "x.rrd", metadata={}, background=True)
+    result = train(Config(env="lqr1d", algo="gaps", iterations=30, seed=0), recorder)
+    recorder.close()
+    assert len(result.J) == 30 and "no rerun here" in recorder.error
