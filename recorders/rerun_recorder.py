@@ -128,12 +128,13 @@ class ViewFrames:
         self._split = None
         epoch_after = split.new_epoch if split is not None else e.epoch
         self._last_epoch = epoch_after
-        b = e.batch
-        visited = b.states[:, :-1][b.alive] if not b.alive.all() else b.states[:, :-1].reshape(-1, b.states.shape[-1])
-        if len(visited):
-            v = visited[:, self._axes]
-            self._lo = np.minimum(self._lo, v.min(axis=0))
-            self._hi = np.maximum(self._hi, v.max(axis=0))
+        b = e.batch  # None where the record kept no samples (--record-batches): no range, no trajectories
+        if b is not None:
+            visited = b.states[:, :-1][b.alive] if not b.alive.all() else b.states[:, :-1].reshape(-1, b.states.shape[-1])
+            if len(visited):
+                v = visited[:, self._axes]
+                self._lo = np.minimum(self._lo, v.min(axis=0))
+                self._hi = np.maximum(self._hi, v.max(axis=0))
         self.emit("iteration", dict(
             iteration=k, epoch=epoch_after, batch_epoch=e.epoch, J=_json_float(e.J), J_stderr=_json_float(e.J_stderr),
             grad_norm=_json_float(e.grad_norm), step_size=_json_float(e.step_size),
@@ -150,7 +151,7 @@ class ViewFrames:
         """The state view at iteration k: the policy after k's update, the visited range, batch k's trajectories."""
         frame = dict(iteration=k, epoch=epoch, lo=self._lo.copy(), hi=self._hi.copy(),
                      params=np.asarray(e.params_after, np.float64))
-        if self.trajectories and k % self.trajectory_every == 0:
+        if self.trajectories and k % self.trajectory_every == 0 and e.batch is not None:
             frame.update(self._trajectories(e.batch.states, e.batch.alive))
         self.emit("draw", frame)
 

@@ -575,7 +575,7 @@ def _run_training(command: str, config: Config, recorder, printer: ProgressPrint
     print(_summary(result, time.monotonic() - t0))
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
-    rerun_error = next((getattr(s, "error", "") for s in sinks if isinstance(s, RerunRecorder)), "") if rrd_path else ""
+    rerun_error = next((s.error for s in getattr(recorder, "recorders", ()) if isinstance(s, RerunRecorder)), "")
     if rerun_error:
         print(f"  rerun view: not complete ({rerun_error}); rebuild it with: gaps replay to-rerun {path}")
     elif rrd_path is not None:
