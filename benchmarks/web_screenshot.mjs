@@ -85,7 +85,9 @@ try {
   if (opt.time !== null) {
     // Scrub: type the iteration into the time field at the right end of the (collapsed) time panel.
     await page.mouse.click(opt.width - 55, opt.height - 15, { clickCount: 3 });
-    await page.keyboard.press("Control+A");
+    await page.keyboard.down("Control");
+    await page.keyboard.press("KeyA");
+    await page.keyboard.up("Control");
     await page.keyboard.type(String(opt.time));
     await page.keyboard.press("Enter");
     await page.mouse.move(opt.width / 2, opt.height / 2);

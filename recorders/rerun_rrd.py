@@ -203,8 +203,10 @@ class Canvas:
             text.append(label)
         strips.append(np.array([[0, 0], [W, 0], [W, H], [0, H], [0, 0]], np.float64))
         colours.append(FRAME)
-        pos += [[W / 2, H + 0.145], [0.0, -0.045]]
-        text += [xlabel, ylabel]
+        for p, t in (([W / 2, H + 0.145], xlabel), ([0.0, -0.045], ylabel)):
+            if t:  # an empty title is left out (the search canvas has its own title there)
+                pos.append(p)
+                text.append(t)
         return strips, colours, np.array(pos, np.float32), text
 
 
@@ -659,7 +661,7 @@ class RrdWriter:
         self._buffer("search/title", "points", when, positions=np.array([[W / 2, -0.13], [W / 2, -0.05]], np.float32),
                      labels=title)
         yt = [(0.0, "0"), (math.pi / 4, "pi/4"), (math.pi / 2, "pi/2"), (3 * math.pi / 4, "3pi/4"), (math.pi, "pi")]
-        self._axes_rows("search", when, canvas, f"threshold on s[{f['axis']}]", "mean angle", yticks=yt)
+        self._axes_rows("search", when, canvas, f"threshold on s[{f['axis']}]", "", yticks=yt)
         # The angles: of the chosen candidate (per trajectory), or the candidates' mean angles when none is valid.
         angles = f["chosen_angles"] if chosen >= 0 else mean[tested]
         counts, edges = np.histogram(angles[np.isfinite(angles)], bins=ANGLE_BINS, range=(0.0, math.pi))

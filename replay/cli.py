@@ -266,6 +266,9 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("-o", "--out", metavar="OUT.rrd", help="default: RUN.rrd next to RUN.mcap")
     p.add_argument("--force", action="store_true", help="overwrite an existing OUT.rrd")
+    p.add_argument("--color-by", default="norm", metavar="C",
+                   help="what fills a region of a 2-D partition: 'norm' (|action mean|, the default) or an action "
+                   "component index")
     p = command("export", "one row per iteration (iteration, epoch, J, J_stderr, grad_norm, convergence_statistic, "
                 "regions, parameters, step_size, split) to a CSV or Parquet file, for pandas & co")
     p.add_argument("run", metavar="RUN.mcap")

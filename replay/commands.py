@@ -247,7 +247,12 @@ def cmd_diff(args) -> int:
 
 
 def cmd_to_rerun(args) -> int:
-    out = to_rerun(args.run, out=args.out, force=args.force)
+    color_by = args.color_by
+    if color_by != "norm":
+        if not color_by.isdigit():
+            raise ValueError(f"--color-by must be 'norm' or an action component index; got {color_by!r}")
+        color_by = int(color_by)
+    out = to_rerun(args.run, out=args.out, force=args.force, color_by=color_by)
     print(f"wrote {out}")
     return 0
 

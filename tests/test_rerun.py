@@ -400,3 +400,12 @@ def test_a_failing_background_writer_does_not_stop_training(tmp_path, monkeypatc
     result = train(Config(env="lqr1d", algo="gaps", iterations=30, seed=0), recorder)
     recorder.close()
     assert len(result.J) == 30 and "no rerun here" in recorder.error
+
+
+def test_color_by_an_action_component(lqr2d, tmp_path):
+    result, mcap, _ = lqr2d
+    out = to_rerun(mcap, tmp_path / "c1.rrd", color_by=1)
+    drawn = table(out, "/state/values")
+    np.testing.assert_allclose(column(drawn, "/state/values", "gaps.RegionsDrawn:value")[-1], result.policy.theta[:, 1])
+    labels = column(table(out, "/state/legend/labels"), "/state/legend/labels", "Points2D:labels")[-1]
+    assert labels[-1] == "mean action[1]" and "0" in labels  # a signed scale, symmetric around 0
