@@ -83,13 +83,23 @@ try {
     if (idle >= 1500 && performance.now() - idle > dataEnd) { drawn = performance.now() - idle; frames = n; break; }
   }
   if (opt.time !== null) {
-    // Scrub: type the iteration into the time field at the right end of the (collapsed) time panel.
-    await page.mouse.click(opt.width - 55, opt.height - 15, { clickCount: 3 });
-    await page.keyboard.down("Control");
-    await page.keyboard.press("KeyA");
-    await page.keyboard.up("Control");
-    await page.keyboard.type(String(opt.time));
-    await page.keyboard.press("Enter");
+    // Scrub: type the iteration into the time field at the right end of the (collapsed) time panel,
+    // then pause with the play/pause button at its left end (the view follows, i.e. plays, the data),
+    // and type it again in case the cursor moved in between.
+    const setTime = async () => {
+      await page.mouse.click(opt.width - 55, opt.height - 15, { clickCount: 3 });
+      await page.keyboard.down("Control");
+      await page.keyboard.press("KeyA");
+      await page.keyboard.up("Control");
+      await page.keyboard.type(String(opt.time));
+      await page.keyboard.press("Enter");
+      await page.keyboard.press("Escape");
+      await new Promise((r) => setTimeout(r, 1000));
+    };
+    await setTime();
+    await page.mouse.click(26, opt.height - 14);
+    await new Promise((r) => setTimeout(r, 1000));
+    await setTime();
     await page.mouse.move(opt.width / 2, opt.height / 2);
   }
   // Check the figure: a screenshot now and one after `settle` more seconds must be the same picture.

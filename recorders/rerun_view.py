@@ -102,7 +102,7 @@ def _free_port(preferred: int) -> int:
     raise ViewError("no free TCP port on 127.0.0.1")
 
 
-def _port(asked: int | None, default: int, what: str) -> int:
+def _port(asked: int | None, default: int, what: str, flag: str = "--port") -> int:
     """The port asked for (an error if it is busy), or the default, or a free one."""
     if asked is None:
         return _free_port(default)
@@ -110,7 +110,7 @@ def _port(asked: int | None, default: int, what: str) -> int:
         try:
             s.bind(("127.0.0.1", asked))
         except OSError:
-            raise ViewError(f"port {asked} on 127.0.0.1 ({what}) is busy; choose another with --port") from None
+            raise ViewError(f"port {asked} on 127.0.0.1 ({what}) is busy; choose another with {flag}") from None
     return asked
 
 
@@ -188,7 +188,7 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
                     raise ViewError("no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer")
                 return subprocess.call([rerun_cli(), str(rrd)])
             wp = _port(web_port, DEFAULT_WEB_PORT, "web viewer")
-            dp = _port(data_port, DEFAULT_DATA_PORT, "data")
+            dp = _port(data_port, DEFAULT_DATA_PORT, "the .rrd file", "--data-port")
             data = data_url(rrd, dp)
             command = web_command(wp, data)
         except (ViewError, RecordingExists) as e:
