@@ -100,8 +100,8 @@ def screenshots(folder: Path, target: Path) -> None:
         for label, when in (("last", None), ("early", 40)):
             png = target / f"rerun-{env}-{label}.png"
             r = open_in_browser(rrd, png, when, settle=20.0)  # docs pictures: give the viewer time to finish
-            print(f"{png}: drawn at {r['drawn_s']} s (data received {r['data_received_s']} s; changed in the 5 s "
-                  f"after: {r['changed_after_drawn']})")
+            print(f"{png}: picture final at {r['stable_s']} s (data received {r['data_received_s']} s; changed "
+                  f"later: {r['changed_after_stable']})")
 
 
 def main() -> None:
@@ -122,24 +122,28 @@ def main() -> None:
             screenshots(folder, args.screenshots)
             return
         rrd = args.rrd or record(folder, "lqr1d", args.iterations)
-        print(f"{rrd.name}: {rrd.stat().st_size / 1e6:.2f} MB; machine load {os.getloadavg()[0]:.2f} (1-min)")
-        results = []
+        # The same views with almost no data: what the viewer itself needs to start and draw them.
+        (folder / "ref").mkdir()
+        reference = record(folder / "ref", "lqr1d", 2)
+        print(f"{rrd.name}: {rrd.stat().st_size / 1e6:.2f} MB; reference (2 iterations, same views): "
+              f"{reference.stat().st_size / 1e6:.3f} MB; machine load {os.getloadavg()[0]:.2f} (1-min)")
+        results = {"run": [], "reference": []}
         for r in range(args.repeats):
-            res = open_in_browser(rrd, args.png or folder / "shot.png")
-            results.append(res)
-            print(f"  run {r}: load event {res['load_event_s']} s, viewer canvas {res['canvas_s']} s, .rrd received "
-                  f"{res['data_received_s']} s, drawn {res['drawn_s']} s (changed afterwards: {res['changed_after_drawn']}); "
-                  f"then in {res['idle_window_s']:.0f} s: "
-                  f"viewer server {res['viewer_server_cpu_s']} s CPU, data server {res['data_server_cpu_s']} s CPU")
-        drawn = [r["drawn_s"] for r in results if r["drawn_s"] is not None]
-        if drawn:
-            since_load = [r["drawn_s"] - r["load_event_s"] for r in results if r["drawn_s"] is not None]
-            print(f"median drawn {statistics.median(drawn):.2f} s after navigation start, "
-                  f"{statistics.median(since_load):.2f} s after the page's load event (target <= 5 s: "
-                  f"{statistics.median(since_load) / 5:.2f} of it)")
+            for name, path in (("reference", reference), ("run", rrd)):
+                res = open_in_browser(path, args.png or folder / "shot.png")
+                results[name].append(res)
+                print(f"  {name:9s} {r}: load event {res['load_event_s']} s, viewer canvas {res['canvas_s']} s, .rrd "
+                      f"received {res['data_received_s']} s, drawn {res['drawn_s']} s, picture final {res['stable_s']} s "
+                      f"(changed later: {res['changed_after_stable']}); then in {res['idle_window_s']:.0f} s: viewer "
+                      f"server {res['viewer_server_cpu_s']} s CPU, data server {res['data_server_cpu_s']} s CPU")
+        final = {k: [x["stable_s"] - x["load_event_s"] for x in v if x["stable_s"] is not None] for k, v in results.items()}
+        if final["run"] and final["reference"]:
+            run, ref = statistics.median(final["run"]), statistics.median(final["reference"])
+            print(f"median: picture final {run:.2f} s after the page's load event (target <= 5 s: {run / 5:.2f} of it); "
+                  f"the 2-iteration reference {ref:.2f} s, so the 1000 iterations' data add {run - ref:+.2f} s "
+                  f"(load {os.getloadavg()[0]:.2f})")
         else:
-            print("never drawn within the timeout")
-
+            print("the picture never settled within the timeout")
 
 if __name__ == "__main__":
     main()

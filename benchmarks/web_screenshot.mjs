@@ -12,8 +12,8 @@
 //   drawn_s           the end of the last busy frame (>= 15 ms of work) before 1.5 s without one,
 //                     after both of the above
 //   frames            busy frames up to then
-//   changed_after_drawn  whether a screenshot --settle seconds (default 5) later differs from one at drawn_s
-//                     (then drawn_s was too early); OUT.png is the later one
+//   stable_s          after that, the first of two identical screenshots 1 s apart: the picture is final
+//   changed_after_stable  whether a screenshot --settle seconds (default 5) later still differs; OUT.png is it
 // Chromium: $CHROMIUM or /usr/bin/chromium; puppeteer-core: $PUPPETEER_CORE or .web/node_modules/puppeteer-core
 // (`make web-tools` installs both).  Only 127.0.0.1 is reachable from the browser.
 import { createRequire } from "node:module";
@@ -102,13 +102,22 @@ try {
     await setTime();
     await page.mouse.move(opt.width / 2, opt.height / 2);
   }
-  // Check the figure: a screenshot now and one after `settle` more seconds must be the same picture.
-  const first = await page.screenshot({ encoding: "base64" });
+  // The picture is final when two screenshots 1 s apart are the same: stable_s is the first of them.
+  let stable = null, previous = await page.screenshot({ encoding: "base64" }), previousAt = performance.now();
+  while (performance.now() < deadline) {
+    await new Promise((r) => setTimeout(r, 1000));
+    const shot = await page.screenshot({ encoding: "base64" });
+    if (shot === previous) { stable = previousAt; break; }
+    previous = shot;
+    previousAt = performance.now();
+  }
+  const first = previous;
   await new Promise((r) => setTimeout(r, opt.settle * 1000));
   const second = await page.screenshot({ encoding: "base64" });
   fs.writeFileSync(out, Buffer.from(second, "base64"));
   console.log(JSON.stringify({ load_event_s: s(loadEvent), canvas_s: s(canvas), data_received_s: s(dataEnd),
-                               data_bytes: dataBytes, drawn_s: s(drawn), frames, changed_after_drawn: first !== second,
+                               data_bytes: dataBytes, drawn_s: s(drawn), frames, stable_s: s(stable),
+                               changed_after_stable: first !== second,
                                console_errors: errors.slice(0, 5) }));
 } finally {
   await browser.close();

@@ -29,6 +29,6 @@ def test_web_viewer_draws_a_run_and_the_servers_go_idle(tmp_path):
     png = tmp_path / "shot.png"
     result = bench_web_view.open_in_browser(rrd, png, width=1200, height=800, idle_seconds=3.0)
     assert result["data_received_s"] is not None and result["data_bytes"] == rrd.stat().st_size
-    assert result["drawn_s"] is not None, result
+    assert result["stable_s"] is not None, result  # the picture settled
     assert png.stat().st_size > 20_000  # a picture, not a blank page
     assert result["viewer_server_cpu_s"] < 0.3 and result["data_server_cpu_s"] < 0.3, result
