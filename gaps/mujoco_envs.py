@@ -188,7 +188,11 @@ class MujocoBatchEnv:
     def _healthy(self) -> np.ndarray:
         low, high = self.task.healthy_z_range
         z = self._qpos[:, 2]
-        finite = np.isfinite(self._qpos).all(axis=1) & np.isfinite(self._qvel).all(axis=1)
+        if self._obs_slice is not None:  # qpos and qvel adjacent: one test over both
+            start = self._obs_slice.start - self.task.excluded_positions
+            finite = np.logical_and.reduce(np.isfinite(self._batch.state[:, start:self._obs_slice.stop]), axis=1)
+        else:
+            finite = np.isfinite(self._qpos).all(axis=1) & np.isfinite(self._qvel).all(axis=1)
         return finite & (low <= z) & (z <= high)
 
     # -- BatchEnv -----------------------------------------------------------------------------
@@ -217,11 +221,12 @@ class MujocoBatchEnv:
         self.initial_qpos, self.initial_qvel = qpos.copy(), qvel.copy()
         self._x = self._forward_position()
         self._done = np.zeros(n, dtype=bool)
+        self._all_running = True
         return self._observe()
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         """The drawn action clipped to the action box (paper, appendix C)."""
-        return np.clip(actions, self.action_low, self.action_high)
+        return np.asarray(actions).clip(self.action_low, self.action_high)
 
     def step(self, actions: np.ndarray, rng: np.random.Generator | None = None):
         """Step every running episode by frame_skip physics steps with the clipped actions."""
@@ -229,22 +234,32 @@ class MujocoBatchEnv:
         if b is None:
             raise RuntimeError(f"{self.name}: step before reset")
         a = self.clip(np.asarray(actions, dtype=float))
-        running = ~self._done
-        all_running = bool(running.all())
-        rewards = np.zeros(self._n)
-        if all_running or running.any():
-            ids = None if all_running else np.flatnonzero(running).astype(np.int32)
+        if self._all_running:  # the common case, with no masking to do
             self._ctrl[:] = a
-            b.step(ids=ids, nstep=self.task.frame_skip)
+            b.step(nstep=self.task.frame_skip)
             x_after = self._forward_position()
-            velocity = (x_after - self._x) / self.dt
-            ctrl_cost = self.task.ctrl_cost_weight * np.sum(np.square(a), axis=1)
+            rewards = self._reward(x_after, a)
+            self._x = x_after
             if self.task.healthy_z_range is not None:
-                reward = velocity + self.task.healthy_reward - ctrl_cost
-            else:
-                reward = velocity - ctrl_cost
-            rewards = np.where(running, reward, 0.0)
+                self._done = ~self._healthy()
+                self._all_running = not self._done.any()
+            return self._observe(), rewards, self._done.copy()
+        running = ~self._done
+        rewards = np.zeros(self._n)
+        if running.any():
+            self._ctrl[:] = a
+            b.step(ids=np.flatnonzero(running).astype(np.int32), nstep=self.task.frame_skip)
+            x_after = self._forward_position()
+            rewards = np.where(running, self._reward(x_after, a), 0.0)
             self._x = np.where(running, x_after, self._x)
             if self.task.healthy_z_range is not None:
                 self._done = self._done | ~self._healthy()
         return self._observe(), rewards, self._done.copy()
+
+    def _reward(self, x_after: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Forward velocity (+ healthy reward) - control cost, for every episode."""
+        velocity = (x_after - self._x) / self.dt
+        ctrl_cost = self.task.ctrl_cost_weight * np.add.reduce(np.square(a), axis=1)
+        if self.task.healthy_z_range is not None:
+            return velocity + self.task.healthy_reward - ctrl_cost
+        return velocity - ctrl_cost

@@ -15,8 +15,22 @@ so the parameter array grows by one row at the end and earlier rows keep their m
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+
+# Box membership costs states x regions x split axes comparisons; above this many, walk the tree.
+_BOX_TEST_LIMIT = 1 << 16
+
+
+@dataclass(frozen=True)
+class _Lookup:
+    axes: np.ndarray  # the axes that splits use
+    cuts: np.ndarray | None  # one split axis: sorted interval upper ends (M - 1,) ...
+    regions: np.ndarray | None  # ... and the region of each interval (M,)
+    low: np.ndarray | None  # several axes: (1, M, len(axes)) region boxes on those axes
+    high: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -100,22 +114,54 @@ class Partition:
     def locate(self, states: np.ndarray) -> np.ndarray:
         """Region index of every state; states (..., dS) -> (...) int64.
 
-        Walks all states down the tree together, one tree level per numpy step, using each
-        node's own split axis.
+        The result is that of walking each state down the tree (left when ``s[axis] <=
+        threshold``), computed the cheapest exact way for the tree's shape: a partition whose
+        splits all lie on one axis is a set of intervals, found by one `searchsorted`; a small
+        tree tests box membership on the split axes; anything else (and any state no box
+        holds: NaN, -inf) walks the tree.
         """
         flat = states.reshape(-1, self.state_dim)
+        if self.n_nodes == 1:
+            return np.zeros(states.shape[:-1], dtype=np.int64)
+        lookup = self._lookup
+        if lookup.cuts is not None:
+            # NaN sorts last and goes right at every node: both end in the last interval.
+            found = lookup.regions[np.searchsorted(lookup.cuts, flat[:, lookup.axes[0]], side="left")]
+        elif len(flat) * lookup.low.size <= _BOX_TEST_LIMIT:
+            x = flat[:, lookup.axes][:, None, :]
+            inside = ((lookup.low < x) & (x <= lookup.high)).all(axis=2)
+            found = inside.argmax(axis=1)
+            held = inside.any(axis=1)
+            if not held.all():
+                found[~held] = self._walk(flat[~held])
+        else:
+            found = self._walk(flat)
+        return found.reshape(states.shape[:-1])
+
+    def _walk(self, flat: np.ndarray) -> np.ndarray:
+        """Walks all states down the tree together, one tree level per numpy step."""
         node = np.zeros(len(flat), dtype=np.int64)
-        if self.n_nodes > 1:
-            rows = np.arange(len(flat))
+        rows = np.arange(len(flat))
+        inside = self.axis[node] >= 0
+        while inside.any():
+            ax = self.axis[node]
+            value = flat[rows, np.maximum(ax, 0)]
+            go_left = value <= self.threshold[node]
+            child = np.where(go_left, self.left[node], self.right[node])
+            node = np.where(inside, child, node)
             inside = self.axis[node] >= 0
-            while inside.any():
-                ax = self.axis[node]
-                value = flat[rows, np.maximum(ax, 0)]
-                go_left = value <= self.threshold[node]
-                child = np.where(go_left, self.left[node], self.right[node])
-                node = np.where(inside, child, node)
-                inside = self.axis[node] >= 0
-        return self.region[node].reshape(states.shape[:-1])
+        return self.region[node]
+
+    @cached_property
+    def _lookup(self) -> "_Lookup":
+        """What `locate` needs, derived once from the (immutable) node arrays."""
+        axes = np.unique(self.axis[self.axis >= 0])
+        low, high = self.boxes()
+        if len(axes) == 1:
+            # Intervals (low, high] on one axis: the sorted upper ends are the cuts.
+            order = np.argsort(high[:, axes[0]], kind="stable")
+            return _Lookup(axes, high[order[:-1], axes[0]].copy(), order.astype(np.int64), None, None)
+        return _Lookup(axes, None, None, low[None, :, axes].copy(), high[None, :, axes].copy())
 
     def split(self, region: int, axis: int, threshold: float) -> "Partition":
         """A new partition with `region` split at ``s[axis] <= threshold``."""

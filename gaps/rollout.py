@@ -46,18 +46,16 @@ def rollout(env: BatchEnv, policy, n: int, horizon: int, rng: np.random.Generato
     states = np.empty((n, horizon + 1, env.state_dim))
     actions = np.empty((n, horizon, env.action_dim))
     rewards = np.empty((n, horizon))
-    alive = np.ones((n, horizon), dtype=bool)
+    terminated = np.empty((n, horizon), dtype=bool)
     regions = np.empty((n, horizon), dtype=np.int64)
-    running = np.ones(n, dtype=bool)
     for t in range(horizon):
         states[:, t] = s
-        a, reg = policy.act(s, rng)
-        s, r, terminated = env.step(a, rng)
+        a, regions[:, t] = policy.act(s, rng)
+        s, rewards[:, t], terminated[:, t] = env.step(a, rng)
         actions[:, t] = a
-        rewards[:, t] = r
-        regions[:, t] = reg
-        alive[:, t] = running
-        running = running & ~terminated
     states[:, horizon] = s
+    # Step t is taken while no earlier step terminated the episode.
+    alive = np.ones((n, horizon), dtype=bool)
+    np.logical_not(np.logical_or.accumulate(terminated[:, :-1], axis=1), out=alive[:, 1:])
     rewards[~alive] = 0.0
     return Batch(states, actions, rewards, alive, regions)

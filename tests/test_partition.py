@@ -85,6 +85,42 @@ def test_locate_ties_go_left(dim):
     assert p1.locate(s).tolist() == [0, 1, 0]
 
 
+def _walk_one_by_one(part: Partition, states: np.ndarray) -> np.ndarray:
+    """The definition: each state walks the tree alone, left when s[axis] <= threshold."""
+    out = np.empty(len(states), dtype=np.int64)
+    for i, s in enumerate(states):
+        n = 0
+        while part.axis[n] >= 0:
+            n = part.left[n] if s[part.axis[n]] <= part.threshold[n] else part.right[n]
+        out[i] = part.region[n]
+    return out
+
+
+@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("one_axis", [False, True])
+@pytest.mark.parametrize("n_states", [7, 3000])
+def test_locate_is_the_tree_walk_for_every_shape_and_value(dim, one_axis, n_states):
+    """locate's shortcuts (intervals on one axis, box membership, the walk for many states)
+    agree with the walk, also on thresholds, NaN and infinities, which no box holds or which
+    sort past every threshold."""
+    rng = _rng(4, dim, one_axis, n_states)
+    if one_axis:  # every split on one axis of a dim-dimensional space
+        part = Partition.whole_space(dim)
+        for c in rng.normal(0.0, 1.5, 12):
+            part = part.split(int(part.locate(np.full((1, dim), c))[0]), dim - 1, float(c))
+    else:
+        part = _random_partition(rng, dim, 12)
+    states = rng.normal(0.0, 1.5, (n_states, dim))
+    special = np.concatenate([part.threshold[part.axis >= 0], [np.nan, np.inf, -np.inf, 0.0, -0.0]])
+    where = rng.random(states.shape) < 0.3
+    states[where] = rng.choice(special, int(where.sum()))
+    got = part.locate(states)
+    assert got.dtype == np.int64 and got.shape == (n_states,)
+    np.testing.assert_array_equal(got, _walk_one_by_one(part, states))
+    batched = states[: n_states // 7 * 7].reshape(7, -1, dim)
+    np.testing.assert_array_equal(part.locate(batched).ravel(), got[: n_states // 7 * 7])
+
+
 def test_axis_respected_in_2d():
     part = Partition.whole_space(2).split(0, 1, 0.0)  # region 0: s1 <= 0, region 1: s1 > 0
     states = np.array([[5.0, -1.0], [-5.0, 1.0], [5.0, 1.0], [-5.0, -1.0]])
