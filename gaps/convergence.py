@@ -28,20 +28,27 @@ class ConvergenceTest:
         self.threshold = threshold
         self._grads: deque[np.ndarray] = deque(maxlen=window)
         self._noise: deque[float] = deque(maxlen=window)
+        self._statistic = float("nan")  # of the current window (update computes it once)
 
     def reset(self) -> None:
         """Start a new epoch (the parameter vector changed shape)."""
         self._grads.clear()
         self._noise.clear()
+        self._statistic = float("nan")
 
     def update(self, mean_grad: np.ndarray, per_trajectory: np.ndarray) -> float:
         """Add one iteration; returns T (NaN until the window is full)."""
         n = len(per_trajectory)
         self._grads.append(mean_grad)
         self._noise.append(float(per_trajectory.var(axis=0, ddof=1).sum()) / n)
-        return self.statistic()
+        self._statistic = self._compute()
+        return self._statistic
 
     def statistic(self) -> float:
+        """T of the current window; NaN until it is full."""
+        return self._statistic
+
+    def _compute(self) -> float:
         if len(self._grads) < self.window:
             return float("nan")
         mean = np.mean(self._grads, axis=0)
@@ -51,5 +58,4 @@ class ConvergenceTest:
         return float(mean @ mean / noise)
 
     def converged(self) -> bool:
-        t = self.statistic()
-        return bool(t <= self.threshold)  # NaN (window not full) compares False
+        return bool(self._statistic <= self.threshold)  # NaN (window not full) compares False
