@@ -8,7 +8,6 @@ closed recursions and J needs no sampling.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize
 
 from gaps.envs import LQR
 
@@ -67,15 +66,45 @@ def expected_return_grad(env: LQR, K, sigma: float, horizon: int, gamma: float) 
 def best_linear_policy(env: LQR, sigma: float, horizon: int, gamma: float) -> tuple[np.ndarray, float]:
     """The gain K* maximizing `expected_return` and J(K*): the optimum a linear policy can reach.
 
-    BFGS from K = 0 with the analytic gradient; J is smooth in K, so this converges to ~1e-12.
+    BFGS from K = 0 with the analytic gradient and a backtracking (Armijo) line search, until
+    the largest gradient entry is below 1e-10; J is smooth in K, so this converges to ~1e-12.
+    (Written out in numpy: the `gaps train` summary on LQR calls it, and importing
+    scipy.optimize costs more than the whole summary takes.)
     """
     shape = (env.action_dim, env.state_dim)
-    res = minimize(
-        lambda k: -expected_return(env, k, sigma, horizon, gamma),
-        np.zeros(shape[0] * shape[1]),
-        jac=lambda k: -expected_return_grad(env, k, sigma, horizon, gamma).ravel(),
-        method="BFGS",
-        options={"gtol": 1e-10, "maxiter": 10_000},
-    )
-    K = res.x.reshape(shape)
-    return K, expected_return(env, K, sigma, horizon, gamma)
+
+    def value(k: np.ndarray) -> float:
+        return expected_return(env, k, sigma, horizon, gamma)
+
+    def slope(k: np.ndarray) -> np.ndarray:
+        return expected_return_grad(env, k, sigma, horizon, gamma).ravel()
+
+    k = np.zeros(shape[0] * shape[1])
+    J, g = value(k), slope(k)
+    inverse = np.eye(len(k))  # approximates the inverse of -Hessian(J), positive definite
+    for iteration in range(10_000):
+        if np.abs(g).max() <= 1e-10:
+            break
+        step = inverse @ g
+        if g @ step <= 0:  # not an ascent direction: restart from the gradient
+            inverse = np.eye(len(k))
+            step = g
+        t = 1.0
+        noise = 64 * np.finfo(float).eps * abs(J)  # J's rounding: near K*, gains are smaller
+        while value(k + t * step) < J + 1e-4 * t * (g @ step) - noise and t > 1e-16:
+            t /= 2
+        if t <= 1e-16 or not np.any(k + t * step != k):
+            break  # no representable improvement left
+        k_new = k + t * step
+        g_new = slope(k_new)
+        s, y = k_new - k, g - g_new  # y: change of the gradient of -J
+        sy = s @ y
+        if sy > 0:
+            if iteration == 0:
+                inverse *= sy / (y @ y)
+            rho = 1.0 / sy
+            v = np.eye(len(k)) - rho * np.outer(s, y)
+            inverse = v @ inverse @ v.T + rho * np.outer(s, s)
+        k, g, J = k_new, g_new, value(k_new)
+    K = k.reshape(shape)
+    return K, value(K)

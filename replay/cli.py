@@ -54,19 +54,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _field_type(annotation) -> type:
+def _field_type(annotation, hints: dict | None = None) -> type:
     """int | None -> int, etc. (annotations are strings under `from __future__ import annotations`)."""
-    hint = typing.get_type_hints(Config)[annotation] if isinstance(annotation, str) else annotation
+    hint = (hints or typing.get_type_hints(Config))[annotation] if isinstance(annotation, str) else annotation
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
         hint = next(a for a in typing.get_args(hint) if a is not type(None))
     return hint
 
 
 def _add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+    hints = typing.get_type_hints(Config)  # once: evaluating them is most of the parser's start-up
     for f in fields(Config):
         if f.name in skip:
             continue
-        kind = _field_type(f.name)
+        kind = _field_type(f.name, hints)
         default = f.default if f.default is not MISSING else None
         shown = "the preset" if default is None else (f"{default:.4g}" if isinstance(default, float) else default)
         parser.add_argument(
