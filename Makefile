@@ -22,7 +22,7 @@ PIP = $(PIP_ENV) $(VPY) -m pip
 
 .DEFAULT_GOAL := help
 
-.PHONY: help venv run test test-slow bench sample clean web-tools
+.PHONY: help venv run test test-slow bench bench-all sample clean web-tools
 
 help:
 	@echo "Targets:"
@@ -30,7 +30,8 @@ help:
 	@echo "  make run        train on lqr1d with GAPS: $(VENV)/bin/gaps train --env lqr1d --algo gaps"
 	@echo "  make test       fast tests: pytest -m \"not slow\""
 	@echo "  make test-slow  only the slow tests: pytest -m slow"
-	@echo "  make bench      run every benchmarks/bench_*.py"
+	@echo "  make bench      the cost of a run (issue 13's table, a few minutes): benchmarks/bench_cost.py"
+	@echo "  make bench-all  run every benchmarks/bench_*.py"
 	@echo "  make sample     regenerate the committed sample recording (recordings/$(SAMPLE).mcap)"
 	@echo "  make clean      remove $(VENV), build artefacts and caches (recordings/ is kept)"
 	@echo "  make web-tools  headless Chromium (Debian) + puppeteer-core (npm, into .web/) for benchmarks/bench_web_view.py"
@@ -60,6 +61,9 @@ test-slow: $(STAMP)
 	$(VPY) -m pytest -m slow || { rc=$$?; [ $$rc -eq 5 ] && echo "no slow tests selected"; [ $$rc -eq 5 ]; }
 
 bench: $(STAMP)
+	$(VPY) benchmarks/bench_cost.py
+
+bench-all: $(STAMP)
 	@set -e; found=0; \
 	for f in benchmarks/bench_*.py; do \
 		[ -e "$$f" ] || continue; \

@@ -9,8 +9,8 @@ Per task, measured in the same run, interleaved, median of R repeats:
   (b)   raw mujoco.batch.Batch stepping, closed loop, random actions: ctrl = U[-1, 1], then
         step(nstep=frame_skip) and read qpos, N = 100 simulations, H steps;
   (b')  the same raw loop replaying the clipped actions that `ours` drew, from the same start
-        states: the same physics, so ours/(b') is the overhead of the policy, the rollout
-        arrays and the env wrapper alone. (The cost of a MuJoCo step depends on the state: joint
+        states, stepping the same simulations (Ant: those still running): the same physics, so
+        ours/(b') is the overhead of the policy, the rollout arrays and the env wrapper alone. (The cost of a MuJoCo step depends on the state: joint
         limits and contacts that an action sequence activates cost solver time.)
   (a)   gymnasium single env (gymnasium.make("<Task>-v4")), Python loop, random actions,
         reset when an episode ends (fewer episodes than N: the rate does not depend on it).
@@ -69,7 +69,8 @@ def ours(env: MujocoBatchEnv, policy, horizon: int, seed: int):
 
 
 def replay(engine, env: MujocoBatchEnv, batch, frame_skip: int) -> float:
-    """(b'): raw stepping of the actions `ours` drew (clipped), from the same start states."""
+    """(b'): raw stepping of the actions `ours` drew (clipped), from the same start states, of the
+    same simulations (those still running at each step): env-steps per second."""
     import mujoco  # noqa: PLC0415
 
     engine.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
@@ -78,13 +79,14 @@ def replay(engine, env: MujocoBatchEnv, batch, frame_skip: int) -> float:
     engine.forward()
     ctrl, qpos = engine.bind("ctrl"), engine.bind("qpos")
     actions = np.ascontiguousarray(env.clip(batch.actions).transpose(1, 0, 2))
+    ids = [None if alive.all() else np.flatnonzero(alive).astype(np.int32) for alive in batch.alive.T]
     t0 = time.perf_counter()
-    for a in actions:
+    for a, running in zip(actions, ids):
         ctrl[:] = a
-        engine.step(nstep=frame_skip)
+        engine.step(ids=running, nstep=frame_skip)
         qpos.copy()
     elapsed = time.perf_counter() - t0
-    return N * len(actions) / elapsed
+    return float(batch.alive.sum()) / elapsed
 
 
 def raw_batch(engine, frame_skip: int, horizon: int, seed: int) -> float:

@@ -234,11 +234,13 @@ class MujocoBatchEnv:
         if b is None:
             raise RuntimeError(f"{self.name}: step before reset")
         a = self.clip(np.asarray(actions, dtype=float))
+        # Before the physics, which evicts the actions from the cache.
+        ctrl_cost = self.task.ctrl_cost_weight * np.add.reduce(np.square(a), axis=1)
         if self._all_running:  # the common case, with no masking to do
             self._ctrl[:] = a
             b.step(nstep=self.task.frame_skip)
             x_after = self._forward_position()
-            rewards = self._reward(x_after, a)
+            rewards = self._reward(x_after, ctrl_cost)
             self._x = x_after
             if self.task.healthy_z_range is not None:
                 self._done = ~self._healthy()
@@ -250,16 +252,15 @@ class MujocoBatchEnv:
             self._ctrl[:] = a
             b.step(ids=np.flatnonzero(running).astype(np.int32), nstep=self.task.frame_skip)
             x_after = self._forward_position()
-            rewards = np.where(running, self._reward(x_after, a), 0.0)
+            rewards = np.where(running, self._reward(x_after, ctrl_cost), 0.0)
             self._x = np.where(running, x_after, self._x)
             if self.task.healthy_z_range is not None:
                 self._done = self._done | ~self._healthy()
         return self._observe(), rewards, self._done.copy()
 
-    def _reward(self, x_after: np.ndarray, a: np.ndarray) -> np.ndarray:
+    def _reward(self, x_after: np.ndarray, ctrl_cost: np.ndarray) -> np.ndarray:
         """Forward velocity (+ healthy reward) - control cost, for every episode."""
         velocity = (x_after - self._x) / self.dt
-        ctrl_cost = self.task.ctrl_cost_weight * np.add.reduce(np.square(a), axis=1)
         if self.task.healthy_z_range is not None:
             return velocity + self.task.healthy_reward - ctrl_cost
         return velocity - ctrl_cost
