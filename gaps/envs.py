@@ -85,7 +85,7 @@ class LQR:
     def step(self, actions, rng):
         s = self._state
         # Row-vector form: s' = s A' + a B'; reward uses s and a before the transition.
-        rewards = -(((s @ self.Q) * s).sum(axis=1) + ((actions @ self.R) * actions).sum(axis=1))
+        rewards = -(np.add.reduce((s @ self.Q) * s, axis=1) + np.add.reduce((actions @ self.R) * actions, axis=1))
         self._state = s @ self.A.T + actions @ self.B.T
         return self._state.copy(), rewards, np.zeros(len(s), dtype=bool)
 

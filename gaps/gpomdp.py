@@ -106,13 +106,16 @@ def estimate_gradient(
         raise ValueError(f"unknown baseline form {baseline_form!r}; choose one of {BASELINE_FORMS}")
     n, h, d = scores.shape
     live = alive[..., None]
-    s = np.where(live, scores, 0.0)
-    w = np.where(alive, rewards, 0.0) * gamma ** np.arange(h)  # discounted rewards (N, H)
+    # Masking where every step was taken would copy the same values: skip it then.
+    all_alive = bool(alive.all())
+    s = scores if all_alive else np.where(live, scores, 0.0)
+    w = (rewards if all_alive else np.where(alive, rewards, 0.0)) * gamma ** np.arange(h)  # discounted rewards (N, H)
     centred = baseline_form == "centred"
     if estimator == "gpomdp":
         if baseline == "optimal":
             c2 = np.cumsum(s, axis=1) ** 2  # (N, H, D)
-            c2 *= live
+            if not all_alive:
+                c2 *= live
             den = c2.sum(axis=0)
             if centred:
                 ref = _reference(c2, w[..., None])  # (H, D)
@@ -121,7 +124,7 @@ def estimate_gradient(
                 b = _safe_ratio(np.einsum("nhd,nh->hd", c2, w), den)
         else:
             b = np.zeros((h, d))
-        adv = np.where(live, w[..., None] - b, 0.0)
+        adv = w[..., None] - b if all_alive else np.where(live, w[..., None] - b, 0.0)
         to_go = np.cumsum(adv[:, ::-1], axis=1)[:, ::-1]
     elif estimator == "reinforce":
         ret = w.sum(axis=1)

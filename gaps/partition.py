@@ -126,7 +126,7 @@ class Partition:
         lookup = self._lookup
         if lookup.cuts is not None:
             # NaN sorts last and goes right at every node: both end in the last interval.
-            found = lookup.regions[np.searchsorted(lookup.cuts, flat[:, lookup.axes[0]], side="left")]
+            found = lookup.regions[lookup.cuts.searchsorted(flat[:, lookup.axes[0]], side="left")]
         elif len(flat) * lookup.low.size <= _BOX_TEST_LIMIT:
             x = flat[:, lookup.axes][:, None, :]
             inside = ((lookup.low < x) & (x <= lookup.high)).all(axis=2)

@@ -126,7 +126,7 @@ class LinearGaussian:
         return self.K.size
 
     def with_params(self, flat: np.ndarray) -> "LinearGaussian":
-        return replace(self, K=np.asarray(flat, dtype=float).reshape(self.K.shape))
+        return LinearGaussian(np.asarray(flat, dtype=float).reshape(self.K.shape), self.sigma, self.kind)
 
     def act(self, states: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Actions (N, dA) for states (N, dS); the region index is 0 for every state."""
@@ -188,7 +188,9 @@ class PiecewisePolicy:
         return getattr(self.base, "sigma", None)
 
     def with_params(self, flat: np.ndarray) -> "PiecewisePolicy":
-        return replace(self, theta=np.asarray(flat, dtype=float).reshape(self.theta.shape))
+        # (direct construction: dataclasses.replace costs more than a GAPS iteration's update)
+        return PiecewisePolicy(self.partition, np.asarray(flat, dtype=float).reshape(self.theta.shape), self.base,
+                               self.kind)
 
     def act(self, states, rng):
         regions = self.partition.locate(states)

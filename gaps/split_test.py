@@ -69,7 +69,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaincinv
 
 HALF_PI = np.pi / 2
 UNIT_ROUNDOFF = 2.0**-53
@@ -122,6 +121,9 @@ def legacy_settings(recorded: dict) -> dict:
 
 def chi2_1_upper(alpha: float) -> float:
     """Upper-alpha quantile of chi^2 with 1 degree of freedom (= scipy.stats.chi2.ppf(1 - alpha, 1))."""
+    # Imported here: scipy.special takes ~0.2 s to import, and only a split search needs it.
+    from scipy.special import gammaincinv  # noqa: PLC0415
+
     return float(2.0 * gammaincinv(0.5, 1.0 - alpha))
 
 
