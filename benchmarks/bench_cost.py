@@ -248,24 +248,27 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="runs of each command line (lines 1-4)")
     parser.add_argument("--mujoco-repeats", type=int, default=3, help="repeats of the MuJoCo lines (5, 6)")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and iterations (a smoke run)")
+    parser.add_argument("--lines", default="1234567", help="which lines to measure, e.g. 5 or 567 (default: all)")
     args = parser.parse_args()
     repeats, mj_repeats = (2, 1) if args.quick else (args.repeats, args.mujoco_repeats)
     print(f"load at start: {load()}   ({os.cpu_count()} cores; python {sys.version.split()[0]})")
     with tempfile.TemporaryDirectory() as folder:
-        lqr_lines(repeats, folder)
-        print(f"   slowest imports on the start-up path: {slowest_imports()}")
+        if set(args.lines) & set("1234"):
+            lqr_lines(repeats, folder)
+            print(f"   slowest imports on the start-up path: {slowest_imports()}")
         from gaps.envs import env_preset  # noqa: PLC0415
 
-        for task in MUJOCO_TASKS:
+        for task in MUJOCO_TASKS if "5" in args.lines else ():
             ratio, rate = mujoco_rollout_line(task, env_preset(task).horizon, mj_repeats)
             line(f"5. {task}: GAPS rollout vs raw mujoco.batch, same actions", f"{ratio:.3f}",
                  f"({rate:.0f} env-steps/s)", ">= 0.95", ratio >= 0.95)
-        for task in MUJOCO_TASKS:
+        for task in MUJOCO_TASKS if "6" in args.lines else ():
             share, wall_ratio, cpu_ratio = recording_share_line(task, 1 if args.quick or task == "ant" else 2,
                                                                 mj_repeats, folder)
             line(f"6. {task}: recording share of a GAPS iteration", f"{share:.2%}",
                  f"(wall x{wall_ratio:.3f}, CPU x{cpu_ratio:.3f})", "<= 3%", share <= 0.03)
-        ant_profile(2 if args.quick else 3, folder)
+        if "7" in args.lines:
+            ant_profile(2 if args.quick else 3, folder)
     print(f"load at end: {load()}")
 
 

@@ -84,6 +84,26 @@ def _safe_ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return out
 
 
+def _cumsum_steps(x: np.ndarray, reverse: bool = False) -> np.ndarray:
+    """np.cumsum(x, axis=1) of (N, H, D), or the reverse (sums over t' >= t), C-contiguous.
+
+    The same additions in the same order either way; for few steps and many components a
+    loop over the steps is faster than numpy's accumulate along a middle axis, which runs one
+    inner loop per (trajectory, component).
+    """
+    n, h, d = x.shape
+    if h * 50 >= n * d:
+        return np.cumsum(x, axis=1) if not reverse else np.ascontiguousarray(np.cumsum(x[:, ::-1], axis=1)[:, ::-1])
+    out = np.empty_like(x)
+    steps = range(h - 2, -1, -1) if reverse else range(1, h)
+    before = 1 if reverse else -1
+    first = h - 1 if reverse else 0
+    out[:, first] = x[:, first]
+    for t in steps:
+        np.add(out[:, t + before], x[:, t], out=out[:, t])
+    return out
+
+
 def _reference(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
     """max_i {values_i : weights_i > 0} over axis 0 (0 where nothing is weighted)."""
     ref = np.where(weights > 0, values, -np.inf).max(axis=0)
@@ -113,7 +133,7 @@ def estimate_gradient(
     centred = baseline_form == "centred"
     if estimator == "gpomdp":
         if baseline == "optimal":
-            c2 = np.cumsum(s, axis=1) ** 2  # (N, H, D)
+            c2 = _cumsum_steps(s) ** 2  # (N, H, D)
             if not all_alive:
                 c2 *= live
             den = c2.sum(axis=0)
@@ -125,7 +145,7 @@ def estimate_gradient(
         else:
             b = np.zeros((h, d))
         adv = w[..., None] - b if all_alive else np.where(live, w[..., None] - b, 0.0)
-        to_go = np.cumsum(adv[:, ::-1], axis=1)[:, ::-1]
+        to_go = _cumsum_steps(adv, reverse=True)
     elif estimator == "reinforce":
         ret = w.sum(axis=1)
         if baseline == "optimal":

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from gaps.envs import LQR
-from gaps.gpomdp import estimate_gradient
+from gaps.gpomdp import _cumsum_steps, estimate_gradient
 from gaps.lqr_exact import expected_return_grad
 from gaps.policies import LinearGaussian
 from gaps.rollout import rollout
@@ -236,6 +236,19 @@ def test_component_visited_only_late_gets_zero_baseline_early():
     assert np.all(est.baseline[:2, 2] == 0.0)
     assert np.all(est.baseline[2:, 2] != 0.0)
     _check_against_naive(est, _episodes(scores, rewards, [H] * N), "gpomdp", "optimal")
+
+
+@pytest.mark.parametrize("shape", [(100, 10, 1), (100, 10, 16), (7, 3, 50), (5, 1, 9), (100, 60, 8)])
+def test_step_cumsum_is_numpys_bit_for_bit(shape):
+    """Both ways of summing over steps (a loop over few steps, numpy's cumsum otherwise) give
+    np.cumsum's values exactly, forwards and backwards, also for NaN and signed zeros."""
+    x = np.random.default_rng(np.random.SeedSequence([5, *shape])).standard_normal(shape)
+    x[x > 2.0], x[x < -2.5] = np.nan, -0.0
+    for reverse, expected in ((False, np.cumsum(x, axis=1)), (True, np.cumsum(x[:, ::-1], axis=1)[:, ::-1])):
+        got = _cumsum_steps(x, reverse=reverse)
+        assert got.flags.c_contiguous
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(expected))
 
 
 def test_unknown_estimator_raises():
