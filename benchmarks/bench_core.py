@@ -29,6 +29,7 @@ from gaps.partition import Partition
 from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy
 from gaps.rollout import rollout
 from gaps.split_search import evaluate_candidates, region_steps, sample_candidates
+from gaps.split_test import SplitTestSettings
 
 
 def per_call(fn, calls: int, repeats: int) -> float:
@@ -72,7 +73,7 @@ def main() -> None:
         s = piecewise.step_scores(b.states[:, :-1], b.actions, b.regions)
         g = estimate_gradient(s, b.rewards, b.alive, gamma)
         steps = sample_candidates(region_steps(b, 0), gamma, candidates, rng)
-        return evaluate_candidates(b, g.step_terms, 0, 1, 0, steps, 0.05, 10)
+        return evaluate_candidates(b, g, 0, 1, 0, steps, SplitTestSettings(0.05, candidates, 10))
 
     batch = rollout(env, piecewise, 100, horizon, rng)
     grad = estimate_gradient(piecewise.step_scores(batch.states[:, :-1], batch.actions, batch.regions), batch.rewards, batch.alive, gamma)
@@ -80,7 +81,7 @@ def main() -> None:
 
     def search_1000():
         steps = sample_candidates(in_region, gamma, 1000, rng)
-        return evaluate_candidates(batch, grad.step_terms, 0, 1, 0, steps, 0.05, 10)
+        return evaluate_candidates(batch, grad, 0, 1, 0, steps, SplitTestSettings(0.05, 1000, 10))
 
     rows = [
         ("GPOMDP iteration, lqr1d, N=1000, H=10", per_call(gpomdp_iteration, 200, args.repeats), 1e-3, 0.6e-3, "vectorized numpy anchor 0.6 ms"),
