@@ -21,7 +21,9 @@ Lines (targets from the issue):
     preset's H, 2 threads) vs raw mujoco.batch stepping of the same (clipped) actions from the
     same start states, stepping the same simulations (those still running: set ctrl, step, read
     qpos): ratio of env-steps per second, each raw replay between two identical rollouts (same
-    seed: same physics). Target >= 0.95 for each task.
+    seed: same physics). Target >= 0.95 for each task. Beside it, the share of the rollout's own
+    wall time spent in the engine's step calls: measured within one run, it moves less with the
+    load than two runs do, and the raw loop cannot exceed it by more than its own bookkeeping.
  6. Recording (MCAP + Rerun, as `gaps train` records) as a share of a MuJoCo GAPS iteration
     (N=100, preset H, 2 threads): time inside the recorders' record() per iteration over the
     iteration's wall time (the target: <= 3%); beside it the iteration's wall time and its
@@ -115,7 +117,25 @@ def slowest_imports(count: int = 6) -> str:
 
 
 # -- line 5: MuJoCo rollout vs raw stepping ---------------------------------------------------------
-def mujoco_rollout_line(task: str, horizon: int, repeats: int) -> tuple[float, float]:
+class PhysicsClock:
+    """Stands in for a mujoco.batch.Batch's engine object: adds up the wall time of its step calls."""
+
+    def __init__(self, engine) -> None:
+        self.engine, self.seconds = engine, 0.0
+
+    def step(self, *args):
+        t = time.perf_counter()
+        try:
+            return self.engine.step(*args)
+        finally:
+            self.seconds += time.perf_counter() - t
+
+    def __getattr__(self, name):
+        return getattr(self.engine, name)
+
+
+def mujoco_rollout_line(task: str, horizon: int, repeats: int) -> tuple[float, float, float]:
+    """(rate ratio to the raw replay, ours in env-steps/s, share of the rollout's wall time in the physics)."""
     from bench_mujoco import N, four_region_policy, replay  # noqa: PLC0415 - loads MuJoCo
     from mujoco import batch as mjbatch  # noqa: PLC0415
 
@@ -126,19 +146,23 @@ def mujoco_rollout_line(task: str, horizon: int, repeats: int) -> tuple[float, f
     policy = four_region_policy(env)
     engine = mjbatch.Batch(env.model, nsim=N, nthread=2)
     rollout(env, policy, N, 20, np.random.default_rng(0))  # warm-up: threads, caches
-    ratios, rates = [], []
+    clock = PhysicsClock(env.engine._b)  # noqa: SLF001 - measuring only
+    env.engine._b = clock  # noqa: SLF001
+    ratios, rates, shares = [], [], []
     for r in range(repeats):
         times = []
         for _ in range(2):  # the same rollout twice (same seed: same physics), around the replay
+            clock.seconds = 0.0
             t = time.perf_counter()
             batch = rollout(env, policy, N, horizon, np.random.default_rng(r))
             times.append(time.perf_counter() - t)
+            shares.append(clock.seconds / times[-1])
             if len(times) == 1:
                 raw_rate = replay(engine, env, batch, env.task.frame_skip)
         ours_rate = int(batch.alive.sum()) / statistics.mean(times)
         ratios.append(ours_rate / raw_rate)
         rates.append(ours_rate)
-    return statistics.median(ratios), statistics.median(rates)
+    return statistics.median(ratios), statistics.median(rates), statistics.median(shares)
 
 
 # -- lines 6 and 7: MuJoCo iterations with recording ------------------------------------------------
@@ -259,9 +283,9 @@ def main() -> None:
         from gaps.envs import env_preset  # noqa: PLC0415
 
         for task in MUJOCO_TASKS if "5" in args.lines else ():
-            ratio, rate = mujoco_rollout_line(task, env_preset(task).horizon, mj_repeats)
+            ratio, rate, physics = mujoco_rollout_line(task, env_preset(task).horizon, mj_repeats)
             line(f"5. {task}: GAPS rollout vs raw mujoco.batch, same actions", f"{ratio:.3f}",
-                 f"({rate:.0f} env-steps/s)", ">= 0.95", ratio >= 0.95)
+                 f"(physics {physics:.1%} of it; {rate:.0f}/s)", ">= 0.95", ratio >= 0.95)
         for task in MUJOCO_TASKS if "6" in args.lines else ():
             share, wall_ratio, cpu_ratio = recording_share_line(task, 1 if args.quick or task == "ant" else 2,
                                                                 mj_repeats, folder)

@@ -129,9 +129,9 @@ class Partition:
             found = lookup.regions[lookup.cuts.searchsorted(flat[:, lookup.axes[0]], side="left")]
         elif len(flat) * lookup.low.size <= _BOX_TEST_LIMIT:
             x = flat[:, lookup.axes][:, None, :]
-            inside = ((lookup.low < x) & (x <= lookup.high)).all(axis=2)
+            inside = np.logical_and.reduce((lookup.low < x) & (x <= lookup.high), axis=2)
             found = inside.argmax(axis=1)
-            held = inside.any(axis=1)
+            held = np.logical_or.reduce(inside, axis=1)
             if not held.all():
                 found[~held] = self._walk(flat[~held])
         else:
