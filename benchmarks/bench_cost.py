@@ -18,14 +18,14 @@ Lines (targets from the issue):
     target <= x1.10.
  4. The default (MCAP + Rerun) vs no recording, likewise: target <= x1.20.
  5. MuJoCo GAPS rollout (gaps.rollout, a 4-region piecewise-constant policy, N=100, the
-    preset's H, 2 threads) vs raw mujoco.batch stepping of the same (clipped) actions from the
+    preset's H but 100 for Ant, 2 threads) vs raw mujoco.batch stepping of the same (clipped) actions from the
     same start states, stepping the same simulations (those still running: set ctrl, step, read
     qpos): ratio of env-steps per second, each raw replay between two identical rollouts (same
     seed: same physics). Target >= 0.95 for each task. Beside it, the share of the rollout's own
     wall time spent in the engine's step calls: measured within one run, it moves less with the
     load than two runs do, and the raw loop cannot exceed it by more than its own bookkeeping.
  6. Recording (MCAP + Rerun, as `gaps train` records) as a share of a MuJoCo GAPS iteration
-    (N=100, preset H, 2 threads): time inside the recorders' record() per iteration over the
+    (N=100, preset H, 2 threads; 2 iterations, Ant 1, after a first one): time inside the recorders' record() per iteration over the
     iteration's wall time (the target: <= 3%); beside it the iteration's wall time and its
     whole-process CPU (where a recorder's background threads count) with recording over without,
     the same run alternately.
@@ -283,16 +283,18 @@ def main() -> None:
         from gaps.envs import env_preset  # noqa: PLC0415
 
         for task in MUJOCO_TASKS if "5" in args.lines else ():
-            ratio, rate, physics = mujoco_rollout_line(task, env_preset(task).horizon, mj_repeats)
+            # Ant at H=100: a ratio per step needs no 200 steps of the slowest task
+            horizon = 100 if task == "ant" else env_preset(task).horizon
+            ratio, rate, physics = mujoco_rollout_line(task, horizon, mj_repeats)
             line(f"5. {task}: GAPS rollout vs raw mujoco.batch, same actions", f"{ratio:.3f}",
                  f"(physics {physics:.1%} of it; {rate:.0f}/s)", ">= 0.95", ratio >= 0.95)
         for task in MUJOCO_TASKS if "6" in args.lines else ():
-            share, wall_ratio, cpu_ratio = recording_share_line(task, 1 if args.quick or task == "ant" else 2,
-                                                                mj_repeats, folder)
+            share, wall_ratio, cpu_ratio = recording_share_line(
+                task, 1 if args.quick or task == "ant" else 2, min(mj_repeats, 2) if task == "ant" else mj_repeats, folder)
             line(f"6. {task}: recording share of a GAPS iteration", f"{share:.2%}",
                  f"(wall x{wall_ratio:.3f}, CPU x{cpu_ratio:.3f})", "<= 3%", share <= 0.03)
         if "7" in args.lines:
-            ant_profile(2 if args.quick else 3, folder)
+            ant_profile(2, folder)
     print(f"load at end: {load()}")
 
 
