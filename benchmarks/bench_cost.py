@@ -18,12 +18,12 @@ Lines (targets from the issue):
     target <= x1.10.
  4. The default (MCAP + Rerun) vs no recording, likewise: target <= x1.20.
  5. MuJoCo GAPS rollout (gaps.rollout, a 4-region piecewise-constant policy, N=100, the
-    preset's H but 100 for Ant, 2 threads) vs raw mujoco.batch stepping of the same (clipped) actions from the
-    same start states, stepping the same simulations (those still running: set ctrl, step, read
-    qpos): ratio of env-steps per second, each raw replay between two identical rollouts (same
-    seed: same physics). Target >= 0.95 for each task. Beside it, the share of the rollout's own
-    wall time spent in the engine's step calls: measured within one run, it moves less with the
-    load than two runs do, and the raw loop cannot exceed it by more than its own bookkeeping.
+    preset's H but 100 for Ant, 2 threads) vs raw mujoco.batch stepping of the same (clipped)
+    actions from the same start states, stepping the same simulations (those still running:
+    set ctrl, step, read qpos). Target >= 0.95 for each task. Both loops run the same physics,
+    whose duration under load varies between runs more than the loops differ; so the figure
+    adds the time each loop spends between engine calls, measured in its own run, to the same
+    physics time (see `mujoco_rollout_line`); the ratio of whole runs is beside it.
  6. Recording (MCAP + Rerun, as `gaps train` records) as a share of a MuJoCo GAPS iteration
     (N=100, preset H, 2 threads; 2 iterations, Ant 1, after a first one): time inside the recorders' record() per iteration over the
     iteration's wall time (the target: <= 3%); beside it the iteration's wall time and its
@@ -72,7 +72,7 @@ def cli_cpu(*args: str) -> float:
 
 
 def line(label: str, figure: str, versus: str, target: str, met: bool) -> None:
-    print(f"{label:58s} {figure:>16s}  {versus:30s} target {target:10s} {'met' if met else 'NOT met'}")
+    print(f"{label:64s} {figure:>12s}  {versus:34s} target {target:10s} {'met' if met else 'NOT met'}")
 
 
 # -- lines 1-4: the command line, whole-process CPU ------------------------------------------------
@@ -85,14 +85,15 @@ def lqr_lines(repeats: int, folder: str) -> None:
         runs["none"].append(cli_cpu(*lqr, "--iterations", "1000", "--no-record"))
         runs["mcap"].append(cli_cpu(*lqr, "--iterations", "1000", "--no-rerun", "--force", "--out", out + "-m"))
         runs["default"].append(cli_cpu(*lqr, "--iterations", "1000", "--force", "--out", out + "-d"))
-    per_it = statistics.median((n - one) / 999 for n, one in zip(runs["none"], runs["1 it"]))
+    per_runs = [(n - one) / 999 for n, one in zip(runs["none"], runs["1 it"])]
+    per_it = statistics.median(per_runs)
     start = statistics.median(runs["1 it"])
     none = statistics.median(runs["none"])
     mcap = statistics.median(m / n for m, n in zip(runs["mcap"], runs["none"]))
     default = statistics.median(d / n for d, n in zip(runs["default"], runs["none"]))
     speedup = RESEARCH_CODE_SECONDS_PER_ITERATION / per_it
     line("1. GAPS LQR-1D iteration, N=100 H=10, no recording", f"{per_it * 1e3:.3f} ms",
-         f"{speedup:.0f}x the research code", "<= 0.7 ms", per_it <= 0.7e-3)
+         f"{speedup:.0f}x the research code (fastest run {min(per_runs) * 1e3:.3f})", "<= 0.7 ms", per_it <= 0.7e-3)
     line("2. gaps train --env lqr1d --iterations 1 --no-record --no-rerun", f"{start:.3f} s CPU",
          "", "<= 0.4 s", start <= 0.4)
     line("3. lqr1d 1000 iterations, MCAP only vs no recording", f"x{mcap:.3f}",
@@ -135,7 +136,15 @@ class PhysicsClock:
 
 
 def mujoco_rollout_line(task: str, horizon: int, repeats: int) -> tuple[float, float, float]:
-    """(rate ratio to the raw replay, ours in env-steps/s, share of the rollout's wall time in the physics)."""
+    """(ours vs raw from the time between engine calls, ours vs raw by whole runs, ours in env-steps/s).
+
+    Both loops run the same physics; under load its duration varies between runs by more than
+    the few percent the loops differ by. So the first figure times, in each loop's own run, what
+    it does between engine calls (the rollout's policy, env wrapper and arrays; the raw loop's
+    ctrl write and qpos read) and adds each to the same physics time, the rollout's:
+    (physics + raw's time between calls) / (physics + ours). The second divides whole runs,
+    each raw replay between two identical rollouts (same seed: same physics).
+    """
     from bench_mujoco import N, four_region_policy, replay  # noqa: PLC0415 - loads MuJoCo
     from mujoco import batch as mjbatch  # noqa: PLC0415
 
@@ -146,23 +155,27 @@ def mujoco_rollout_line(task: str, horizon: int, repeats: int) -> tuple[float, f
     policy = four_region_policy(env)
     engine = mjbatch.Batch(env.model, nsim=N, nthread=2)
     rollout(env, policy, N, 20, np.random.default_rng(0))  # warm-up: threads, caches
-    clock = PhysicsClock(env.engine._b)  # noqa: SLF001 - measuring only
-    env.engine._b = clock  # noqa: SLF001
-    ratios, rates, shares = [], [], []
+    ours_clock, raw_clock = PhysicsClock(env.engine._b), PhysicsClock(engine._b)  # noqa: SLF001 - measuring only
+    env.engine._b, engine._b = ours_clock, raw_clock  # noqa: SLF001
+    between, whole, rates = [], [], []
     for r in range(repeats):
-        times = []
+        times, physics = [], []
         for _ in range(2):  # the same rollout twice (same seed: same physics), around the replay
-            clock.seconds = 0.0
+            ours_clock.seconds = 0.0
             t = time.perf_counter()
             batch = rollout(env, policy, N, horizon, np.random.default_rng(r))
             times.append(time.perf_counter() - t)
-            shares.append(clock.seconds / times[-1])
+            physics.append(ours_clock.seconds)
             if len(times) == 1:
-                raw_rate = replay(engine, env, batch, env.task.frame_skip)
-        ours_rate = int(batch.alive.sum()) / statistics.mean(times)
-        ratios.append(ours_rate / raw_rate)
-        rates.append(ours_rate)
-    return statistics.median(ratios), statistics.median(rates), statistics.median(shares)
+                raw_clock.seconds = 0.0
+                steps = int(batch.alive.sum())
+                raw_time = steps / replay(engine, env, batch, env.task.frame_skip)
+                raw_between = raw_time - raw_clock.seconds
+        for t, phys in zip(times, physics):
+            between.append((phys + raw_between) / t)
+        whole.append(raw_time / statistics.mean(times))
+        rates.append(steps / statistics.mean(times))
+    return statistics.median(between), statistics.median(whole), statistics.median(rates)
 
 
 # -- lines 6 and 7: MuJoCo iterations with recording ------------------------------------------------
@@ -285,9 +298,9 @@ def main() -> None:
         for task in MUJOCO_TASKS if "5" in args.lines else ():
             # Ant at H=100: a ratio per step needs no 200 steps of the slowest task
             horizon = 100 if task == "ant" else env_preset(task).horizon
-            ratio, rate, physics = mujoco_rollout_line(task, horizon, mj_repeats)
+            ratio, whole, rate = mujoco_rollout_line(task, horizon, mj_repeats)
             line(f"5. {task}: GAPS rollout vs raw mujoco.batch, same actions", f"{ratio:.3f}",
-                 f"(physics {physics:.1%} of it; {rate:.0f}/s)", ">= 0.95", ratio >= 0.95)
+                 f"(whole runs {whole:.3f}; {rate:.0f}/s)", ">= 0.95", ratio >= 0.95)
         for task in MUJOCO_TASKS if "6" in args.lines else ():
             share, wall_ratio, cpu_ratio = recording_share_line(
                 task, 1 if args.quick or task == "ant" else 2, min(mj_repeats, 2) if task == "ant" else mj_repeats, folder)
