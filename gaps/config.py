@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from .envs import UnknownEnvironment, env_preset, make_env, preset_table
 from .gpomdp import BASELINES, ESTIMATORS
 from .optim import OPTIMIZERS, STEP_SCHEDULES
+from .split_test import CORRECTIONS, SPLIT_TESTS
 
 ALGORITHMS = ("gaps", "gpomdp")
 AXIS_ORDERS = ("round-robin", "shuffle")
@@ -56,7 +57,15 @@ class Config:
     alpha: float = _opt(0.05, "significance level of the split test (Rayleigh test and the "
                         "100(1-alpha) percent confidence interval of the mean angle)")
     candidates: int = _opt(50, "split-point candidates sampled per split search")
-    min_angles: int = _opt(10, "minimum trajectories visiting both sides of a candidate for it to be tested")
+    min_angles: int = _opt(10, "minimum trajectories visiting both sides of a candidate for it to be tested "
+                           "(inner-product: minimum trajectories with a non-zero gradient on each side)")
+    split_test: str = _opt("angles", "split test deciding which candidates are valid: angles (Appendix B, the "
+                           "paper's: von Mises interval of the per-trajectory angles inside (pi/2, pi]) or "
+                           "inner-product (one-sided test of <E g_left, E g_right> < 0 by the unbiased "
+                           "U-statistic and its jackknife variance; see docs/algorithm.md)", SPLIT_TESTS)
+    split_correction: str = _opt("none", "multiple-testing control over the candidates of one search: none, "
+                                 "holm (family-wise error) or bh (Benjamini-Hochberg false discovery rate)",
+                                 CORRECTIONS)
     max_splits: int | None = _opt(None, "maximum number of expansions (default: unlimited)")
     expansion_retries: int = _opt(0, "failed expansion attempts tolerated before expansion stops for good; "
                                   "0 is Algorithm 1 (stop at the first attempt where no region has a valid "

@@ -21,23 +21,46 @@ def _as_gain(env: LQR, K) -> np.ndarray:
     return K.reshape(shape)
 
 
-def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float) -> float:
+def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float, offset=None) -> float:
     """Exact J = sum_{t<H} gamma^t E[r_t], from the propagated state mean m_t and covariance S_t.
 
-    Rewards are on the state before the transition, matching `LQR.step`.
+    The policy is a_t = K s_t + offset + sigma eps_t (offset: (dA,), default 0; K = 0 with an
+    offset is a one-region GAPS policy, a constant Gaussian action). Rewards are on the state
+    before the transition, matching `LQR.step`.
     """
     K = _as_gain(env, K)
+    k0 = np.zeros(env.action_dim) if offset is None else np.asarray(offset, dtype=float).reshape(env.action_dim)
     F = env.A + env.B @ K
     noise = sigma**2 * env.B @ env.B.T
     action_noise = sigma**2 * np.trace(env.R)
     m, S = env.s0_mean.astype(float), env.s0_cov.astype(float)
     J = 0.0
     for t in range(horizon):
-        Km = K @ m
-        r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + Km @ env.R @ Km) - action_noise
+        a = K @ m + k0
+        r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + a @ env.R @ a) - action_noise
         J += gamma**t * r
-        m, S = F @ m, F @ S @ F.T + noise
+        m, S = F @ m + env.B @ k0, F @ S @ F.T + noise
     return float(J)
+
+
+def expected_return_grad_offset(env: LQR, K, offset, sigma: float, horizon: int, gamma: float) -> np.ndarray:
+    """Analytic dJ/d offset, shape (dA,), of `expected_return` with a_t = K s_t + offset + sigma eps_t.
+
+    Only the state mean depends on the offset: m_{t+1} = F m_t + B k0, so dm_t/dk0 = G_t with
+    G_0 = 0, G_{t+1} = F G_t + B, and the action mean K m_t + k0 has derivative K G_t + I:
+    dJ/dk0 = -sum_t gamma^t 2 [G_t' Q m_t + (K G_t + I)' R (K m_t + k0)].
+    """
+    K = _as_gain(env, K)
+    k0 = np.asarray(offset, dtype=float).reshape(env.action_dim)
+    F = env.A + env.B @ K
+    eye = np.eye(env.action_dim)
+    m = env.s0_mean.astype(float)
+    G = np.zeros((env.state_dim, env.action_dim))
+    grad = np.zeros(env.action_dim)
+    for t in range(horizon):
+        grad -= gamma**t * 2.0 * (G.T @ env.Q @ m + (K @ G + eye).T @ env.R @ (K @ m + k0))
+        m, G = F @ m + env.B @ k0, F @ G + env.B
+    return grad
 
 
 def expected_return_grad(env: LQR, K, sigma: float, horizon: int, gamma: float) -> np.ndarray:

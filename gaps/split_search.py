@@ -21,7 +21,7 @@ import numpy as np
 
 from .gpomdp import GradientEstimate
 from .rollout import Batch
-from .split_test import AngleTest, SplitTestSettings, angle_test, angles_between, zero_sides
+from .split_test import SplitTest, SplitTestSettings, split_test, zero_sides
 
 
 def region_steps(batch: Batch, region: int) -> np.ndarray:
@@ -92,7 +92,7 @@ class SplitSearchResult:
     axis: int
     candidate_steps: np.ndarray  # (K, 2) int: (trajectory, t) of each sampled candidate state
     thresholds: np.ndarray  # (K,) s_t[axis] of each candidate
-    test: AngleTest  # per-candidate statistics, arrays (K,)
+    test: SplitTest  # per-candidate statistics and the decision, arrays (K,)
     norm_left: np.ndarray  # (K,) ||mean_i g_left_i||
     norm_right: np.ndarray  # (K,)
     chosen: int  # index of the selected candidate, -1 if none is valid
@@ -118,7 +118,9 @@ def evaluate_candidates(
     candidate_steps: np.ndarray,
     settings: SplitTestSettings,
 ) -> SplitSearchResult:
-    """Phases 3-4 for given candidate states: gradients, split test, selection by ||g_l|| + ||g_r||."""
+    """Phases 3-4 for given candidate states: gradients, split test (`settings.test`,
+    `settings.correction`), selection by ||g_l|| + ||g_r|| among the valid ones (the paper's,
+    for every test)."""
     thresholds = batch.states[candidate_steps[:, 0], candidate_steps[:, 1], axis]
     return evaluate_thresholds(batch, grad, region, params_per_region, axis, thresholds, settings, candidate_steps)
 
@@ -146,10 +148,9 @@ def evaluate_thresholds(
     left, right = candidate_gradients(batch.states[:, :-1, axis], in_region, terms, thresholds)
     (left, scale_left), (right, scale_right) = (
         (x[..., :p], x[..., p:] if bounded else None) for x in (left, right))
-    zero = (zero_sides(left, scale_left, settings.zero_rule, batch.n, batch.horizon)
-            | zero_sides(right, scale_right, settings.zero_rule, batch.n, batch.horizon))
-    angles = np.where(zero, np.nan, angles_between(left, right))
-    test = angle_test(angles, settings.alpha, settings.min_angles)
+    zero_left = zero_sides(left, scale_left, settings.zero_rule, batch.n, batch.horizon)
+    zero_right = zero_sides(right, scale_right, settings.zero_rule, batch.n, batch.horizon)
+    test, angles = split_test(left, right, zero_left, zero_right, settings)
     mean_left, mean_right = left.mean(axis=1), right.mean(axis=1)
     norm_left = np.linalg.norm(mean_left, axis=1)
     norm_right = np.linalg.norm(mean_right, axis=1)

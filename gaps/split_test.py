@@ -73,6 +73,8 @@ import numpy as np
 HALF_PI = np.pi / 2
 UNIT_ROUNDOFF = 2.0**-53
 ZERO_RULES = ("rounding-bound", "exact")
+SPLIT_TESTS = ("angles", "inner-product")
+CORRECTIONS = ("none", "holm", "bh")
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ class SplitTestSettings:
     rounding_bound: str = ("|g_h| <= gamma_n sum_side |score_t,h| sum_{j>=t} (|w_j| + 3 max_i |w_ij|), "
                            "gamma_n = n u / (1 - n u), u = 2^-53, n = 2N + 4H + 16")
     baseline_form: str = "centred"  # gaps.gpomdp.BASELINE_FORMS
+    test: str = "angles"  # SPLIT_TESTS: which test decides validity (older records: angles)
+    correction: str = "none"  # CORRECTIONS: control over the K candidates of a search
 
     @property
     def legacy(self) -> bool:
@@ -148,6 +152,13 @@ def angles_between(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     Uses Kahan's formula 2 atan2(| |v|u - |u|v |, | |v|u + |u|v |), accurate near 0 and pi
     where arccos of a normalised dot product is not.
     """
+    difference, total, nonzero = kahan_norms(left, right)
+    return np.where(nonzero, 2.0 * np.arctan2(difference, total), np.nan)
+
+
+def kahan_norms(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two norms of Kahan's formula and where both vectors are non-zero. Negating `right`
+    swaps the norms exactly, so the angle with -right is 2 atan2(total, difference)."""
     # The angle does not depend on the vectors' lengths: rescale each by its largest entry
     # first, so that norms neither underflow nor overflow.
     su = np.abs(left).max(axis=-1, keepdims=True, initial=0.0)
@@ -158,8 +169,7 @@ def angles_between(left: np.ndarray, right: np.ndarray) -> np.ndarray:
         nu = np.linalg.norm(u, axis=-1)[..., None]
         nv = np.linalg.norm(v, axis=-1)[..., None]
         a, b = u * nv, v * nu
-        angle = 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
-    return np.where(nonzero, angle, np.nan)
+        return np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1), nonzero
 
 
 @dataclass(frozen=True)
@@ -174,20 +184,32 @@ class AngleTest:
     ci_low: np.ndarray  # folded confidence interval (eqs. 36-37), NaN where undefined
     ci_high: np.ndarray
     valid: np.ndarray  # bool
+    p_value: np.ndarray  # smallest level at which the sample passes 2-3 (valid at alpha' iff p < alpha')
 
 
 def angle_test(angles: np.ndarray, alpha: float, min_angles: int) -> AngleTest:
     """Appendix B on each row of `angles` (K, N); NaN entries are excluded trajectories."""
-    angles = np.atleast_2d(angles)
+    return angle_statistics(*angle_sums(np.atleast_2d(angles)), alpha, min_angles)
+
+
+def angle_sums(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(n, C, S, equal) of each row of (K, N) angles (eq. 32): usable count, sums of cosines and
+    sines, and whether all usable angles are equal."""
     usable = ~np.isnan(angles)
     n = usable.sum(axis=1)
     c = np.where(usable, np.cos(angles), 0.0).sum(axis=1)
     s = np.where(usable, np.sin(angles), 0.0).sum(axis=1)
+    equal = (n > 0) & (np.nanmax(np.where(usable, angles, -np.inf), axis=1, initial=-np.inf)
+                       == np.nanmin(np.where(usable, angles, np.inf), axis=1, initial=np.inf))
+    return n, c, s, equal
+
+
+def angle_statistics(n: np.ndarray, c: np.ndarray, s: np.ndarray, equal: np.ndarray, alpha: float,
+                     min_angles: int) -> AngleTest:
+    """Eqs. 33-37 and the decision from the sums of `angle_sums` (any shape)."""
     r = np.hypot(c, s)
     # Equal angles have R = n exactly; summing cosines and sines can leave R a rounding error
     # below n, which arccos near 1 would turn into a spurious ~1e-8 interval width.
-    equal = (n > 0) & (np.nanmax(np.where(usable, angles, -np.inf), axis=1, initial=-np.inf)
-                       == np.nanmin(np.where(usable, angles, np.inf), axis=1, initial=np.inf))
     r = np.where(equal, n, r)
     chi = chi2_1_upper(alpha)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -206,6 +228,7 @@ def angle_test(angles: np.ndarray, alpha: float, min_angles: int) -> AngleTest:
     ci_low = np.maximum(mean - half_width, 0.0)
     ci_high = np.minimum(mean + half_width, np.pi)
     valid = (n >= min_angles) & (p < alpha) & defined & (ci_low > HALF_PI)
+    p_value = np.maximum(p, _ci_level(nf, r, rbar, mean))
     return AngleTest(
         n_angles=n,
         resultant_length=np.where(n > 0, rbar, np.nan),
@@ -215,4 +238,189 @@ def angle_test(angles: np.ndarray, alpha: float, min_angles: int) -> AngleTest:
         ci_low=ci_low,
         ci_high=ci_high,
         valid=valid,
+        p_value=np.where(n > 0, p_value, np.nan),
     )
+
+
+def _ci_level(n: np.ndarray, r: np.ndarray, rbar: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """The smallest alpha at which the interval of eqs. 36-37 lies in (pi/2, pi].
+
+    ci_low = mean - arccos(arg(chi)) > pi/2  <=>  arg(chi) > sin(mean) (for mean > pi/2), and arg
+    decreases in chi = chi^2_{1;alpha}, so the condition holds exactly for chi < chi*:
+      eq. 36 (R/n <= 2/3): chi* = 4 n R^2 cos^2(mean) / (2 n^2 - sin^2(mean) R^2)
+      eq. 37:              chi* = n log((n^2 - sin^2(mean) R^2) / (n^2 - R^2))   (inf when R = n)
+    and the level is P(chi^2_1 > chi*) = erfc(sqrt(chi* / 2)); 1 when mean <= pi/2.
+    """
+    from scipy.special import erfc  # noqa: PLC0415 (imported by the searches only, see chi2_1_upper)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sin2, cos2 = np.sin(mean) ** 2, np.cos(mean) ** 2
+        small = 4 * n * r**2 * cos2 / (2 * n**2 - sin2 * r**2)
+        large = np.where(r >= n, np.inf, n * np.log((n**2 - sin2 * r**2) / (n**2 - r**2)))
+        chi_star = np.where(rbar <= 2.0 / 3.0, small, large)
+        level = erfc(np.sqrt(np.maximum(chi_star, 0.0) / 2.0))
+    return np.where(mean > HALF_PI, level, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The inner-product test (issue 11, part 4)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InnerProductTest:
+    """H0: <E g_l, E g_r> >= 0 against H1: < 0, for each of K candidates (arrays (K,))."""
+
+    n_left: np.ndarray  # trajectories with a non-zero left gradient
+    n_right: np.ndarray
+    statistic: np.ndarray  # U = sum_{i != j} <g_l_i, g_r_j> / (n (n - 1)), unbiased for <E g_l, E g_r>
+    stderr: np.ndarray  # jackknife standard error of U
+    p_value: np.ndarray  # Phi(U / stderr), one-sided; NaN where stderr = 0
+
+
+def inner_product_test(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_right: np.ndarray,
+                       signs: np.ndarray | None = None) -> InnerProductTest:
+    """The U-statistic test on per-trajectory pairs (K, N, P); zero_* (K, N) mark zero sides.
+
+    With column sums L = sum_i g_l_i, R = sum_i g_r_i and D_i = <g_l_i, g_r_i>:
+    U = (<L, R> - sum_i D_i) / (n (n - 1)); the leave-one-out values are
+    U_(-i) = (<L, R> - <g_l_i, R> - <L, g_r_i> + 2 D_i - sum_j D_j) / ((n - 1)(n - 2)), and the
+    jackknife variance (n - 1)/n sum_i (U_(-i) - mean)^2 estimates Var U (biased upward, by the
+    Efron-Stein inequality). docs/algorithm.md has the derivation and the assumptions.
+
+    signs (D, N) of +-1: the test on D sign-flipped versions g_r_i -> signs[d, i] g_r_i at once
+    (`replay.calibrate`); the results then have shape (D, K).
+    """
+    from scipy.special import ndtr  # noqa: PLC0415 (imported by the searches only, see chi2_1_upper)
+
+    left = np.where(zero_left[..., None], 0.0, left)
+    right = np.where(zero_right[..., None], 0.0, right)
+    n = left.shape[1]
+    sum_l = left.sum(axis=1)  # (K, P)
+    d = np.einsum("knp,knp->kn", left, right)
+    l_dot_sum_r = np.einsum("kp,knp->kn", sum_l, right)  # <L, g_r_i>
+    if signs is None:
+        sum_r, sum_d, flip = right.sum(axis=1), d.sum(axis=1), 1.0
+    else:  # sums over i of signs * (g_r_i, D_i): matrix products over the trajectories
+        sum_r, sum_d, flip = np.einsum("dn,knp->dkp", signs, right), signs @ d.T, signs[:, None, :]
+    total = np.einsum("...kp,kp->...k", sum_r, sum_l)
+    r_dot_l = np.einsum("knp,...kp->...kn", left, sum_r)  # <g_l_i, R>
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (total - sum_d) / (n * (n - 1.0))
+        loo = (total[..., None] - r_dot_l - flip * (l_dot_sum_r - 2.0 * d) - sum_d[..., None]) / ((n - 1.0) * (n - 2.0))
+        var = (n - 1.0) / n * ((loo - loo.mean(axis=-1, keepdims=True)) ** 2).sum(axis=-1)
+        se = np.sqrt(var)
+        p = np.where(se > 0, ndtr(u / se), np.nan)
+    return InnerProductTest((~zero_left).sum(axis=1), (~zero_right).sum(axis=1), u, se, p)
+
+
+def adjust_p_values(p: np.ndarray, correction: str) -> np.ndarray:
+    """Adjusted p-values over the candidates of one search, along the last axis (NaN: not tested).
+
+    holm: step-down, controls the family-wise error at any dependence; bh: Benjamini-Hochberg
+    step-up, controls the false discovery rate under independence or positive dependence
+    (PRDS; nearby thresholds share most of their samples). m = the number of tested
+    candidates. A candidate is valid when its adjusted p-value is below alpha.
+    """
+    p = np.asarray(p, dtype=float)
+    if correction == "none":
+        return p.copy()
+    if correction not in CORRECTIONS:
+        raise ValueError(f"unknown correction {correction!r}; choose one of {CORRECTIONS}")
+    tested = np.isfinite(p)
+    m = tested.sum(axis=-1, keepdims=True)
+    order = np.argsort(np.where(tested, p, np.inf), axis=-1, kind="stable")  # untested last
+    ranked = np.take_along_axis(p, order, axis=-1)
+    rank = np.arange(1, p.shape[-1] + 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if correction == "holm":
+            adjusted = np.maximum.accumulate(np.where(rank <= m, (m - rank + 1) * ranked, -np.inf), axis=-1)
+        else:
+            scaled = np.where(rank <= m, m / rank * ranked, np.inf)
+            adjusted = np.flip(np.minimum.accumulate(np.flip(scaled, -1), axis=-1), -1)
+    adjusted = np.where(rank <= m, np.minimum(adjusted, 1.0), np.nan)
+    out = np.empty_like(p)
+    np.put_along_axis(out, order, adjusted, axis=-1)
+    return out
+
+
+def decision(settings: SplitTestSettings, a: AngleTest | None, ip: InnerProductTest | None):
+    """(valid, p_adjusted) of the configured test and correction, candidates along the last axis."""
+    if settings.test == "angles":
+        p = np.where(a.n_angles >= settings.min_angles, a.p_value, np.nan)
+    else:
+        p = np.where(np.minimum(ip.n_left, ip.n_right) >= settings.min_angles, ip.p_value, np.nan)
+    adjusted = adjust_p_values(p, settings.correction)
+    if settings.test == "angles" and settings.correction == "none":
+        return a.valid, adjusted
+    return np.isfinite(adjusted) & (adjusted < settings.alpha), adjusted
+
+
+def decide(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_right: np.ndarray,
+           settings: SplitTestSettings) -> np.ndarray:
+    """Validity only, for (..., K, N, P) gradients (e.g. many null draws of one search at once):
+    computes just the configured test; the correction runs over K within each leading index."""
+    if settings.test not in SPLIT_TESTS:
+        raise ValueError(f"unknown split test {settings.test!r}; choose one of {SPLIT_TESTS}")
+    lead, (n, p) = left.shape[:-2], left.shape[-2:]
+    flat = [x.reshape(-1, n, p) for x in (left, right)]
+    zeros = [z.reshape(-1, n) for z in (zero_left, zero_right)]
+    a = ip = None
+    if settings.test == "angles":
+        angles = np.where(zeros[0] | zeros[1], np.nan, angles_between(*flat))
+        a = angle_test(angles, settings.alpha, settings.min_angles)
+        a = AngleTest(**{k: v.reshape(lead) for k, v in a.__dict__.items()})
+    else:
+        ip = inner_product_test(*flat, *zeros)
+        ip = InnerProductTest(**{k: v.reshape(lead) for k, v in ip.__dict__.items()})
+    return decision(settings, a, ip)[0]
+
+
+@dataclass(frozen=True)
+class SplitTest:
+    """Per-candidate statistics of a search (arrays (K,)): every test's, and the decision.
+
+    The angle fields are Appendix B's (`AngleTest`); `valid` is the decision of the test and
+    correction the settings name. Records written before issue 11, part 4 lack the fields
+    after `ci_high` but `valid`: they read as None.
+    """
+
+    n_angles: np.ndarray
+    resultant_length: np.ndarray
+    rayleigh_statistic: np.ndarray
+    rayleigh_p: np.ndarray
+    mean_angle: np.ndarray
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    valid: np.ndarray  # bool: the decision
+    angle_p: np.ndarray | None = None  # AngleTest.p_value
+    n_left: np.ndarray | None = None  # InnerProductTest fields
+    n_right: np.ndarray | None = None
+    inner_product: np.ndarray | None = None
+    inner_product_se: np.ndarray | None = None
+    inner_product_p: np.ndarray | None = None
+    p_adjusted: np.ndarray | None = None  # the deciding test's p-values after the correction
+
+
+def split_test(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_right: np.ndarray,
+               settings: SplitTestSettings) -> tuple[SplitTest, np.ndarray]:
+    """Every test on (K, N, P) left/right gradients; validity by `settings.test` and `.correction`.
+    Returns the statistics and the (K, N) per-trajectory angles (NaN: excluded).
+
+    Support: the angle test needs n_angles >= min_angles (trajectories with both sides
+    non-zero), the inner-product test min(n_left, n_right) >= min_angles. With correction
+    `none` the angle test's validity is Appendix B's exactly (`AngleTest.valid`); otherwise a
+    candidate with support is valid when its adjusted p-value is below alpha.
+    """
+    if settings.test not in SPLIT_TESTS:
+        raise ValueError(f"unknown split test {settings.test!r}; choose one of {SPLIT_TESTS}")
+    angles = np.where(zero_left | zero_right, np.nan, angles_between(left, right))
+    a = angle_test(angles, settings.alpha, settings.min_angles)
+    ip = inner_product_test(left, right, zero_left, zero_right)
+    valid, adjusted = decision(settings, a, ip)
+    return SplitTest(
+        n_angles=a.n_angles, resultant_length=a.resultant_length, rayleigh_statistic=a.rayleigh_statistic,
+        rayleigh_p=a.rayleigh_p, mean_angle=a.mean_angle, ci_low=a.ci_low, ci_high=a.ci_high, valid=valid,
+        angle_p=a.p_value, n_left=ip.n_left, n_right=ip.n_right, inner_product=ip.statistic,
+        inner_product_se=ip.stderr, inner_product_p=ip.p_value, p_adjusted=adjusted,
+    ), angles

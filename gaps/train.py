@@ -130,7 +130,8 @@ def initial_state(config: Config, env) -> TrainState:
 
 
 def split_test_settings(config: Config) -> SplitTestSettings:
-    return SplitTestSettings(config.alpha, config.candidates, config.min_angles)
+    return SplitTestSettings(config.alpha, config.candidates, config.min_angles, test=config.split_test,
+                             correction=config.split_correction)
 
 
 def axis_order(config: Config, epoch: int, state_dim: int, rng: np.random.Generator) -> list[int]:

@@ -21,11 +21,13 @@ from gaps.events import (
 from gaps.partition import Partition
 from gaps.rollout import Batch
 from gaps.split_search import SplitSearchResult
-from gaps.split_test import AngleTest, legacy_settings
+from gaps.split_test import SplitTest, legacy_settings
 
 from .schema import CLASSES, FORMAT_VERSION, FormatError, decode_array, encode_array
 
 _TEST_FIELDS = ("n_angles", "resultant_length", "rayleigh_statistic", "rayleigh_p", "mean_angle", "ci_low", "ci_high", "valid")
+# Statistics added by issue 11, part 4: records written before lack them (they decode as None).
+_NEW_TEST_FIELDS = ("angle_p", "n_left", "n_right", "inner_product", "inner_product_se", "inner_product_p", "p_adjusted")
 _PARTITION_ARRAYS = ("axis", "threshold", "left", "right", "region")
 
 
@@ -192,7 +194,8 @@ def decode_iteration(parts: dict[str, object]) -> IterationDone:
 
 def encode_split_search(e: SplitSearched):
     r = e.result
-    tests = {name: encode_array(getattr(r.test, name)) for name in _TEST_FIELDS}
+    tests = {name: encode_array(getattr(r.test, name)) for name in _TEST_FIELDS + _NEW_TEST_FIELDS
+             if getattr(r.test, name) is not None}
     return CLASSES["SplitSearch"](
         iteration=e.iteration, epoch=e.epoch, attempt=e.attempt, region_rank=e.region_rank, region=r.region,
         axis=r.axis, region_variance=e.region_variance, found=r.found, chosen=r.chosen, threshold=r.threshold,
@@ -201,13 +204,15 @@ def encode_split_search(e: SplitSearched):
         candidate_steps=encode_array(r.candidate_steps), thresholds=encode_array(r.thresholds),
         norm_left=encode_array(r.norm_left), norm_right=encode_array(r.norm_right),
         grad_left=encode_array(r.grad_left), grad_right=encode_array(r.grad_right),
-        chosen_angles=encode_array(r.chosen_angles), **tests,
+        chosen_angles=encode_array(r.chosen_angles), split_test=e.settings.test, correction=e.settings.correction,
+        **tests,
     )
 
 
 def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
     where = f"split search at iteration {msg.iteration}"
-    test = AngleTest(**{name: _arr(msg, name, where) for name in _TEST_FIELDS})
+    test = SplitTest(**{name: _arr(msg, name, where) for name in _TEST_FIELDS},
+                     **{name: _arr(msg, name, where) for name in _NEW_TEST_FIELDS if msg.HasField(name)})
     result = SplitSearchResult(
         region=int(msg.region), axis=int(msg.axis), candidate_steps=_arr(msg, "candidate_steps", where),
         thresholds=_arr(msg, "thresholds", where), test=test, norm_left=_arr(msg, "norm_left", where),
@@ -216,6 +221,8 @@ def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
     )
     if (msg.alpha, msg.candidates_setting, msg.min_angles) != (settings.alpha, settings.candidates, settings.min_angles):
         settings = replace(settings, alpha=msg.alpha, candidates=int(msg.candidates_setting), min_angles=int(msg.min_angles))
+    if msg.split_test and (msg.split_test, msg.correction) != (settings.test, settings.correction):
+        settings = replace(settings, test=msg.split_test, correction=msg.correction)
     return SplitSearched(int(msg.iteration), int(msg.epoch), int(msg.attempt), int(msg.region_rank),
                          msg.region_variance, result, settings)
 

@@ -80,6 +80,10 @@ MESSAGES: dict[str, list[tuple[str, str]]] = {
         ("mean_angle", "Array"), ("ci_low", "Array"), ("ci_high", "Array"), ("norm_left", "Array"),
         ("norm_right", "Array"), ("valid", "Array"), ("grad_left", "Array"), ("grad_right", "Array"),
         ("chosen_angles", "Array"),
+        # issue 11, part 4 (absent from older records)
+        ("split_test", "string"), ("correction", "string"), ("angle_p", "Array"), ("n_left", "Array"),
+        ("n_right", "Array"), ("inner_product", "Array"), ("inner_product_se", "Array"),
+        ("inner_product_p", "Array"), ("p_adjusted", "Array"),
     ],
     "SplitApplied": [
         ("iteration", "uint64"), ("new_epoch", "uint64"), ("region", "uint32"), ("new_region", "uint32"),

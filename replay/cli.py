@@ -23,12 +23,14 @@ from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import best_linear_policy, expected_return
+from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import RECORD_BATCHES, McapRecorder, RecordingExists, default_recording_path
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.mcap_reader import RecordingError
 from recorders.rerun_view import to_rerun, view
 
+from .calibrate import NULLS
 from .commands import run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
@@ -246,6 +248,9 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--search", type=int, required=True, metavar="N",
                    help="index of the search in record order (0-based; `gaps replay searches RUN.mcap` lists them)")
     p.add_argument("--alpha", type=float, help="significance level (default: the recorded one)")
+    p.add_argument("--split-test", choices=SPLIT_TESTS, help="the split test (default: the recorded one)")
+    p.add_argument("--split-correction", choices=CORRECTIONS,
+                   help="multiple-testing correction over the candidates (default: the recorded one)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--candidates", type=int, metavar="C", help="sample C new candidates (default: the recorded ones)")
     g.add_argument("--all-states", action="store_true", help="every visited state in the region")
@@ -254,6 +259,32 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--region", type=int, help="another region (at that iteration)")
     p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
+    p = command("calibrate", "is a recorded split decision more than chance? Re-run the recorded test (or "
+                "another) on every search's stored left/right gradients under a null built from the same samples, "
+                "and compare the observed valid candidates with the null's")
+    p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("--null", choices=NULLS, default="sign-flip",
+                   help="sign-flip: each trajectory's right gradient times a random sign, the same for every "
+                   "candidate of a search; permute: right gradients re-paired with a random permutation of the "
+                   "trajectories (default: sign-flip)")
+    p.add_argument("--draws", type=int, default=200, metavar="D", help="null draws per search (default: 200)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="search s draws from SeedSequence(S, spawn_key=(s,)); exact under a given seed (default: 0)")
+    p.add_argument("--split-test", choices=SPLIT_TESTS, help="calibrate this test instead of the recorded one")
+    p.add_argument("--split-correction", choices=CORRECTIONS, help="with this correction instead of the recorded one")
+    p.add_argument("--alpha", type=float, help="at this level instead of the recorded one")
+    p.add_argument("--plot", metavar="PNG", help="write a plot of observed vs null valid candidates per search")
+    p = command("truth", "ground truth for recorded searches by fresh rollouts of the policy that acted: expected "
+                "left/right gradients of every candidate with 95 percent intervals, whether eq. 38 truly holds, the "
+                "first-order improvement of splitting there, against the recorded decisions. Cost: about 2 s per "
+                "search for lqr1d at 100000 episodes; MuJoCo tasks simulate episodes x H steps per search")
+    p.add_argument("run", metavar="RUN.mcap")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--search", type=int, metavar="K", help="index of the search in record order (0-based)")
+    g.add_argument("--all", action="store_true", help="every recorded search")
+    p.add_argument("--episodes", type=int, default=100_000, metavar="N", help="fresh episodes per search (default: 100000)")
+    p.add_argument("--seed", type=int, metavar="S", help="episodes from SeedSequence(S, spawn_key=(iteration, 3, attempt)) "
+                   "(default: the run's seed)")
     p = command("evaluate", "fresh episodes of a rebuilt policy: J with a 95 percent CI. With no options: the final "
                 "policy on the run's own evaluation stream, which reproduces the recorded /run/evaluation exactly")
     p.add_argument("run", metavar="RUN.mcap")

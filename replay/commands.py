@@ -12,10 +12,12 @@ import numpy as np
 from recorders.mcap_reader import RecordingError
 from recorders.rerun_view import to_rerun
 
+from .calibrate import calibrate, plot_calibration
 from .diff import diff
 from .evaluation import evaluate
 from .recheck import recheck
 from .run import open_run
+from .truth import truth
 from .whatif import plot_whatif, whatif
 
 
@@ -176,7 +178,8 @@ def cmd_whatif(args) -> int:
         if value is not None and not 1 <= value <= MAX_CANDIDATES:
             raise ValueError(f"--{name} must be in 1..{MAX_CANDIDATES}; got {value}")
     with open_run(args.run) as run:
-        w = whatif(run, args.search, alpha=args.alpha, candidates=args.candidates, all_states=args.all_states,
+        w = whatif(run, args.search, alpha=args.alpha, split_test=args.split_test, correction=args.split_correction,
+                   candidates=args.candidates, all_states=args.all_states,
                    grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
     if args.plot:
         plot_whatif(w, args.plot)
@@ -186,6 +189,8 @@ def cmd_whatif(args) -> int:
         return 0
     print(f"search {d['search']} (iteration {d['iteration']}, region {d['region']}, axis {d['axis']}), "
           f"alpha {d['alpha']}, {d['candidate_set']}")
+    print(f"  test: {d['recorded_split_test']} / correction {d['recorded_correction']} recorded, "
+          f"{d['split_test']} / {d['correction']} in the what-if")
     print(f"  {'':10s} {'candidates':>10s} {'valid':>6s} {'split at':>12s} {'||g_l||+||g_r||':>16s}")
     for name in ("recorded", "what_if"):
         s = d[name]
@@ -198,6 +203,69 @@ def cmd_whatif(args) -> int:
           f"threshold moves: {'yes' if d['threshold_moves'] else 'no'}")
     if args.plot:
         print(f"  plot: {args.plot}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    with open_run(args.run) as run:
+        c = calibrate(run, args.null, args.draws, args.seed, split_test=args.split_test,
+                      correction=args.split_correction, alpha=args.alpha)
+    if args.plot:
+        plot_calibration(c, args.plot)
+    if args.json:
+        _print_json(c.as_dict())
+        return 0
+    d = c.summary()
+    print(f"{d['path']}: {d['split_test']}/{d['correction']} at alpha {d['alpha']}, {d['null']} null "
+          f"({d['draws']} draws, seed {d['seed']})")
+    print(f"  searches: {d['searches']}; with a valid candidate: {d['searches_with_valid']} observed, "
+          f"{d['null_expected']:.2f} expected under the null (sd {d['null_sd']:.2f}), z = {d['z']:+.2f}")
+    print(f"  valid per tested candidate: {d['valid_rate']:.4f} observed, {d['null_valid_rate']:.4f} under the null "
+          f"({d['candidates_tested']} candidates tested)")
+    if d["applied_splits"]:
+        per = ", ".join(f"{p:.2f}" for p in d["applied_null_p"][:20])
+        print(f"  splits applied: {d['applied_splits']}; a null draw of the same search splits too in "
+              f"{100 * d['applied_null_split_rate']:.0f}% of draws (per split, null P(#valid >= observed): {per})")
+    print(f"  {'search':>6s} {'iter':>6s} {'region':>6s} {'axis':>4s} {'tested':>6s} {'valid':>5s} {'null mean':>9s} "
+          f"{'null P(found)':>13s} {'null p':>7s}")
+    for x in c.searches[:40]:
+        mark = "  split" if x.applied else ""
+        print(f"  {x.index:6d} {x.iteration:6d} {x.region:6d} {x.axis:4d} {x.tested:6d} {x.observed_valid:5d} "
+              f"{np.mean(x.null_valid):9.2f} {x.null_found_rate:13.2f} {x.null_p:7.2f}{mark}")
+    if len(c.searches) > 40:
+        print(f"  ... and {len(c.searches) - 40} more (use --json)")
+    if args.plot:
+        print(f"  plot: {args.plot}")
+    return 0
+
+
+def cmd_truth(args) -> int:
+    with open_run(args.run) as run:
+        report = truth(run, None if args.all else [args.search], args.episodes, args.seed)
+    if args.json:
+        _print_json(report.as_dict())
+        return 0
+    d = report.summary()
+    for s in report.searches:
+        counts = {o: sum(c.opposite == o for c in s.candidates) for o in ("yes", "no", "undetermined")}
+        valid = sum(c.recorded_valid for c in s.candidates)
+        chosen = "none chosen" if s.chosen < 0 else (
+            f"chosen candidate's true improvement ranks {s.chosen_rank} of {len(s.candidates)}"
+            + (" (within its CI of the best)" if s.chosen_indistinguishable_from_best else ""))
+        print(f"search {s.index} (iteration {s.iteration}, region {s.region}, axis {s.axis}): {len(s.candidates)} "
+              f"candidates, truly opposite {counts['yes']} / not {counts['no']} / undetermined {counts['undetermined']}; "
+              f"recorded valid {valid}; {chosen}")
+        print(f"  {s.episodes} episodes, seed {s.seed}, spawn key {s.seed_spawn_key}; improvement with {s.step}")
+    t = d["confusion"]
+    print(f"{d['path']}: {d['searches']} searches, {d['candidates']} candidates")
+    print(f"  {'':10s} {'opposite':>9s} {'not':>6s} {'undetermined':>13s}")
+    for v in ("valid", "invalid"):
+        print(f"  {v:10s} {t[v]['yes']:9d} {t[v]['no']:6d} {t[v]['undetermined']:13d}")
+    fmt = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
+    print(f"  power P(valid | truly opposite) {fmt(d['power'])}; P(valid | not opposite) {fmt(d['false_valid_rate'])}")
+    if d["chosen"]:
+        print(f"  chosen candidates: {d['chosen']}; truly opposite {d['chosen_truly_opposite']}; best true improvement "
+              f"{d['chosen_best']}; within CI of the best {d['chosen_indistinguishable_from_best']}")
     return 0
 
 
@@ -260,7 +328,8 @@ def cmd_to_rerun(args) -> int:
 COMMANDS = {
     "to-rerun": cmd_to_rerun, "searches": cmd_searches,
     "info": cmd_info, "policy": cmd_policy, "recheck": cmd_recheck, "whatif": cmd_whatif,
-    "evaluate": cmd_evaluate, "diff": cmd_diff, "export": cmd_export,
+    "evaluate": cmd_evaluate, "diff": cmd_diff, "export": cmd_export, "calibrate": cmd_calibrate,
+    "truth": cmd_truth,
 }
 
 

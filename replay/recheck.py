@@ -71,7 +71,10 @@ LEMMA_TOLERANCE = 1e-10
 
 
 def _compare(a, b, path: str, out: list[str]) -> None:
-    """Append a description of every difference between recorded `a` and recomputed `b`."""
+    """Append a description of every difference between recorded `a` and recomputed `b`.
+    A recorded None is a statistic the record's format did not have yet: not compared."""
+    if a is None and b is not None:
+        return
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         a, b = np.asarray(a), np.asarray(b)
         if a.shape != b.shape:
@@ -210,7 +213,8 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
     live = ListRecorder()
     # The test's settings from the config, not the record; its numerical conventions (zero rule,
     # baseline form) from the record, so that older records re-check under theirs.
-    settings = replace(started.split_test, alpha=c.alpha, candidates=c.candidates, min_angles=c.min_angles)
+    settings = replace(started.split_test, alpha=c.alpha, candidates=c.candidates, min_angles=c.min_angles,
+                       test=c.split_test, correction=c.split_correction)
     split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
     redone_searches = live.of(SplitSearched)
     if len(redone_searches) != len(recorded):

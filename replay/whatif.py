@@ -1,7 +1,7 @@
 """What if a recorded split search had used other settings? Re-run it on its stored batch.
 
 The search is re-run with the same `gaps` functions on the stored samples, with any of: another
-significance level, another candidate set (more sampled candidates, every visited state in the
+significance level, another split test or multiple-testing correction, another candidate set (more sampled candidates, every visited state in the
 region, an evenly spaced grid), another axis or another region. The report says which
 decisions flip for the recorded candidates and where the chosen threshold moves.
 """
@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from gaps.split_search import SplitSearchResult, evaluate_candidates, evaluate_thresholds, region_steps, sample_candidates
+from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 
 from .run import Run
 
@@ -30,6 +31,10 @@ class WhatIf:
     flips: np.ndarray  # indices of recorded candidates whose validity flips (same candidates only)
     same_candidates: bool
     min_angles: int = 0  # candidates with fewer usable angles are not tested
+    split_test: str = "angles"  # the what-if's test and correction
+    correction: str = "none"
+    recorded_test: str = "angles"  # the recorded search's
+    recorded_correction: str = "none"
 
     def as_dict(self) -> dict:
         def side(r: SplitSearchResult) -> dict:
@@ -40,7 +45,9 @@ class WhatIf:
             }
         return {
             "search": self.search_index, "iteration": self.iteration, "region": self.region, "axis": self.axis,
-            "alpha": self.alpha, "candidate_set": self.candidate_set, "recorded": side(self.recorded),
+            "alpha": self.alpha, "split_test": self.split_test, "correction": self.correction,
+            "recorded_split_test": self.recorded_test, "recorded_correction": self.recorded_correction,
+            "candidate_set": self.candidate_set, "recorded": side(self.recorded),
             "what_if": side(self.result), "same_candidates": self.same_candidates,
             "flipped_candidates": [int(i) for i in self.flips],
             "decision_flips": self.recorded.found != self.result.found,
@@ -53,6 +60,8 @@ def whatif(
     search_index: int,
     *,
     alpha: float | None = None,
+    split_test: str | None = None,
+    correction: str | None = None,
     candidates: int | None = None,
     all_states: bool = False,
     grid: int | None = None,
@@ -81,7 +90,11 @@ def whatif(
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1); got {alpha}")
     p = run.started.params_per_region
-    settings = replace(s.settings, alpha=alpha)
+    for name, value, choices in (("split test", split_test, SPLIT_TESTS), ("correction", correction, CORRECTIONS)):
+        if value is not None and value not in choices:
+            raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+    settings = replace(s.settings, alpha=alpha, test=split_test or s.settings.test,
+                       correction=correction or s.settings.correction)
     in_region = region_steps(batch, region)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
     same_place = region == s.result.region and axis == s.result.axis
@@ -104,43 +117,64 @@ def whatif(
         label = "the recorded candidates"
     same = label == "the recorded candidates"
     flips = np.flatnonzero(result.test.valid != s.result.test.valid) if same else np.zeros(0, dtype=np.int64)
-    return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same, s.settings.min_angles)
+    return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same, s.settings.min_angles,
+                  settings.test, settings.correction, s.settings.test, s.settings.correction)
 
 
 def plot_whatif(w: WhatIf, path) -> None:
-    """PNG: the selection statistic and the CI lower bound along the thresholds, recorded vs what-if."""
+    """PNG: the selection statistic along the thresholds, recorded vs what-if, and below it the CI
+    lower bound of the mean angle (the angle test without correction, on both sides) or else the
+    deciding p-values after the correction."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    by_angle = all((t, c) == ("angles", "none") for t, c in ((w.split_test, w.correction),
+                                                            (w.recorded_test, w.recorded_correction)))
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
-    below = -0.35  # where candidates without a defined interval are drawn: under the axis, apart from the rest
+    below = -0.35 if by_angle else 10.0 ** -17  # where untested / undefined candidates are drawn, apart from the rest
     styles = (("recorded", w.recorded, dict(marker="o", s=46, facecolors="none", linewidths=1.3)),
               ("what-if", w.result, dict(marker="x", s=22, linewidths=1.0)))
     for name, r, style in styles:
         stat = r.norm_left + r.norm_right
-        tested = r.test.n_angles >= w.min_angles
-        defined = tested & np.isfinite(r.test.ci_low)
+        if by_angle:
+            value = r.test.ci_low
+            defined = (r.test.n_angles >= w.min_angles) & np.isfinite(value)
+        else:  # records before issue 11, part 4 have no p-values: all drawn as untested
+            value = r.test.p_adjusted if r.test.p_adjusted is not None else np.full(len(stat), np.nan)
+            defined = np.isfinite(value)
+            value = np.maximum(value, 10.0 ** -15)
         colour = np.where(r.test.valid, "tab:green", np.where(defined, "tab:red", "tab:gray"))
         colour_kw = "edgecolors" if style.get("facecolors") == "none" else "c"
         top.scatter(r.thresholds, stat, **{colour_kw: colour}, **style,
                     label=f"{name}: {int(r.test.valid.sum())} valid, {int((~defined).sum())} untested or undefined")
-        bottom.scatter(r.thresholds[defined], r.test.ci_low[defined], **{colour_kw: colour[defined]}, **style)
+        bottom.scatter(r.thresholds[defined], value[defined], **{colour_kw: colour[defined]}, **style)
         bottom.scatter(r.thresholds[~defined], np.full(int((~defined).sum()), below), **{colour_kw: "tab:gray"}, **style)
         if r.found:
             top.axvline(r.threshold, color="tab:red" if name == "what-if" else "tab:blue", ls="--", lw=1,
                         label=f"{name} split at {r.threshold:.4g}")
-    bottom.axhline(np.pi / 2, color="k", lw=0.8)
-    bottom.axhline(below / 2, color="0.7", lw=0.6, ls=":")
     x0 = bottom.get_xlim()[0]
-    bottom.text(x0, np.pi / 2, " pi/2: valid above", va="bottom", fontsize=8)
-    bottom.text(x0, below, f" fewer than {w.min_angles} angles, or interval undefined", va="bottom", fontsize=8, color="0.4")
-    bottom.set_ylim(below - 0.25, np.pi + 0.1)
+    if by_angle:
+        bottom.axhline(np.pi / 2, color="k", lw=0.8)
+        bottom.axhline(below / 2, color="0.7", lw=0.6, ls=":")
+        bottom.text(x0, np.pi / 2, " pi/2: valid above", va="bottom", fontsize=8)
+        bottom.text(x0, below, f" fewer than {w.min_angles} angles, or interval undefined", va="bottom", fontsize=8,
+                    color="0.4")
+        bottom.set_ylim(below - 0.25, np.pi + 0.1)
+        bottom.set_ylabel("CI lower bound of the mean angle")
+    else:
+        bottom.set_yscale("log")
+        bottom.axhline(w.alpha, color="k", lw=0.8)
+        bottom.axhline(10.0 ** -16, color="0.7", lw=0.6, ls=":")
+        bottom.text(x0, w.alpha, " alpha: valid below", va="bottom", fontsize=8)
+        bottom.text(x0, below, " not tested (too little support)", va="bottom", fontsize=8, color="0.4")
+        bottom.set_ylim(10.0 ** -18, 2.0)
+        bottom.set_ylabel("p-value after the correction")
     top.set_ylabel("||g_left|| + ||g_right||")
-    bottom.set_ylabel("CI lower bound of the mean angle")
     bottom.set_xlabel(f"threshold on axis {w.axis} (region {w.region})")
-    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}\n"
+    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}; test "
+                  f"{w.recorded_test}/{w.recorded_correction} recorded, {w.split_test}/{w.correction} what-if\n"
                   f"green valid, red invalid, grey untested or undefined; circles recorded, crosses what-if", fontsize=9)
     top.legend(fontsize=8)
     fig.savefig(path, dpi=110)

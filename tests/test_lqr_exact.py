@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gaps.envs import LQR
-from gaps.lqr_exact import best_linear_policy, expected_return, expected_return_grad
+from gaps.lqr_exact import best_linear_policy, expected_return, expected_return_grad, expected_return_grad_offset
 
 SIGMA = np.sqrt(0.1)
 H = 10
@@ -112,3 +112,31 @@ def test_best_linear_policy_is_a_maximum(d):
         assert expected_return(env, K_star - u, SIGMA, H, GAMMA) < J_star
     if d == 1:
         assert -1.0 < K_star[0, 0] < 0.0
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_constant_action_policy_return_and_gradient(d):
+    """a = k0 + sigma eps (a one-region GAPS policy): J against Monte Carlo, dJ/dk0 against
+    central finite differences of the exact J, and the offset-free case against K-only J."""
+    env = LQR(state_dim=d)
+    k0 = np.linspace(-0.7, 0.4, d)
+    K = np.zeros((d, d))
+    rng = _rng(50, d)
+    s = env.reset(N_MC, rng)
+    G = np.zeros(N_MC)
+    for t in range(H):
+        s, r, _ = env.step(k0 + SIGMA * rng.standard_normal((N_MC, d)), rng)
+        G += GAMMA**t * r
+    exact = expected_return(env, K, SIGMA, H, GAMMA, offset=k0)
+    assert abs(G.mean() - exact) < 4 * G.std(ddof=1) / np.sqrt(N_MC)
+    grad = expected_return_grad_offset(env, K, k0, SIGMA, H, GAMMA)
+    eps = 1e-5
+    fd = [(expected_return(env, K, SIGMA, H, GAMMA, offset=k0 + eps * e) -
+           expected_return(env, K, SIGMA, H, GAMMA, offset=k0 - eps * e)) / (2 * eps) for e in np.eye(d)]
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6)
+    assert np.all(np.abs(grad) > 1.0)  # not a stationary point: the check has teeth
+    Kr = _random_stable_gain(env, 11)
+    assert expected_return(env, Kr, SIGMA, H, GAMMA, offset=np.zeros(d)) == expected_return(env, Kr, SIGMA, H, GAMMA)
+    fd = [(expected_return(env, Kr, SIGMA, H, GAMMA, offset=k0 + eps * e) -
+           expected_return(env, Kr, SIGMA, H, GAMMA, offset=k0 - eps * e)) / (2 * eps) for e in np.eye(d)]
+    np.testing.assert_allclose(expected_return_grad_offset(env, Kr, k0, SIGMA, H, GAMMA), fd, rtol=1e-6, atol=1e-6)
