@@ -67,6 +67,7 @@ Edge cases (decided here, recorded with every search):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -123,6 +124,7 @@ def legacy_settings(recorded: dict) -> dict:
     return out
 
 
+@lru_cache(maxsize=64)
 def chi2_1_upper(alpha: float) -> float:
     """Upper-alpha quantile of chi^2 with 1 degree of freedom (= scipy.stats.chi2.ppf(1 - alpha, 1))."""
     # Imported here: scipy.special takes ~0.2 s to import, and only a split search needs it.

@@ -257,7 +257,7 @@ def _tested(g: SearchGradients, settings: SplitTestSettings) -> int:
 
 
 def plot_calibration(c: Calibration, path) -> None:
-    """PNG: valid candidates per search, observed (dots; red: the split was applied) against the
+    """PNG: valid candidates per search, observed (dots; red: the record split at this search) against the
     null's 5-95% band and mean."""
     import matplotlib
 
@@ -275,7 +275,7 @@ def plot_calibration(c: Calibration, path) -> None:
         obs = np.array([v.observed_valid for v in s])
         applied = np.array([v.applied for v in s])
         ax.scatter(x[~applied], obs[~applied], s=14, color="tab:blue", label="observed", zorder=3)
-        ax.scatter(x[applied], obs[applied], s=22, color="tab:red", label="observed, split applied", zorder=4)
+        ax.scatter(x[applied], obs[applied], s=22, color="tab:red", label="observed; the record split here", zorder=4)
     d = c.summary()
     ax.set_xlabel("search (record order)")
     ax.set_ylabel("valid candidates")

@@ -58,7 +58,11 @@ ENVS = {
     "lqr1d-n1000": dict(env="lqr1d", batch=1000, optimizer="adam", step_size=0.01, iterations=2000, max_splits=15),
 }
 STOPS_OF = {"lqr1d-n1000": ("paper",)}
-TRUTH = {"lqr1d": (10, 20_000), "lqr2d": (10, 20_000), "minigolf": (6, 10_000), "lqr1d-n1000": (6, 20_000)}
+# Cut to keep the study within ~2 hours of one core on a shared machine: Minigolf and the
+# diagnostic train with three of the tests (every test is still re-decided on their truth searches).
+TESTS_OF = {env: [("angles", "none"), ("inner-product", "none"), ("inner-product", "holm")]
+            for env in ("minigolf", "lqr1d-n1000")}
+TRUTH = {"lqr1d": (10, 20_000), "lqr2d": (10, 20_000), "minigolf": (4, 10_000), "lqr1d-n1000": (4, 20_000)}
 
 
 def run_name(env: str, test: str, correction: str, stop: str, seed: int) -> str:
@@ -129,7 +133,7 @@ def cmd_run(args) -> int:
     for env in args.envs.split(","):
         for stop in STOPS_OF.get(env, tuple(STOPS)):
             retries = STOPS[stop]
-            for test, correction in TESTS:
+            for test, correction in TESTS_OF.get(env, TESTS):
                 for seed in seeds:
                     name = run_name(env, test, correction, stop, seed)
                     result = out / "results" / f"{name}.json"
