@@ -116,7 +116,7 @@ def main() -> None:
     cli_env = {**os.environ, "PYTHONPATH": str(REPO)}
     for name, path in records.items():
         run = replay.open(path)
-        n = len(run.searches())
+        n = len(run.searches)
         for test in ("angles", "inner-product"):
             t_in = statistics.median(_timed(lambda: calibrate(run, draws=200, split_test=test))
                                      for _ in range(max(1, args.repeats // 2)))
@@ -131,7 +131,7 @@ def main() -> None:
     print("\n3. truth, lqr1d, one search, 100000 episodes")
     run = replay.open(records["preset (paper stop rule)"])
     t = _timed(lambda: search_truth(run, 0, episodes=100_000))
-    print(f"   {t:6.2f} s per search ({len(run.searches()[0].result.thresholds)} candidates)")
+    print(f"   {t:6.2f} s per search ({len(run.searches[0].result.thresholds)} candidates)")
     run.close()
     print(f"\nload average after: {os.getloadavg()[0]:.2f}; records in {tmp}")
 

@@ -224,7 +224,7 @@ def calibrate(run: Run, null: str = "sign-flip", draws: int = 200, seed: int = 0
             raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
     if alpha is not None and not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1); got {alpha}")
-    searches = run.searches()
+    searches = run.searches
     applied = {(s.iteration, s.threshold) for s in run.splits}
     out: list[SearchCalibration] = []
     cache: dict[int, object] = {}

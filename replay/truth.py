@@ -169,7 +169,7 @@ def _preconditioner(run: Run, k: int, region: int, p: int) -> tuple[np.ndarray, 
 
 def search_truth(run: Run, index: int, episodes: int = 100_000, seed: int | None = None) -> SearchTruth:
     """Ground truth for recorded search `index` (record order)."""
-    searches = run.searches()
+    searches = run.searches
     if not 0 <= index < len(searches):
         raise IndexError(f"search {index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
     if not 2 <= episodes <= MAX_EPISODES:
@@ -248,6 +248,6 @@ def _weighted_u(sums: dict, n: int, w: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def truth(run: Run, indices: list[int] | None = None, episodes: int = 100_000, seed: int | None = None) -> TruthReport:
     """Ground truth for the given searches (default: every recorded search)."""
-    n = len(run.searches())
+    n = len(run.searches)
     indices = list(range(n)) if indices is None else indices
     return TruthReport(str(run.path), [search_truth(run, i, episodes, seed) for i in indices])

@@ -52,7 +52,7 @@ def main() -> None:
             run = replay.open(path)
             p = run.started.params_per_region
             row = dict.fromkeys(totals, 0)
-            for s in run.searches():
+            for s in run.searches:
                 redone = run.recompute(s.iteration)
                 batch = redone.iteration.batch
                 scores = redone.policy.step_scores(batch.states[:, :-1], batch.actions, batch.regions)

@@ -71,7 +71,7 @@ def run_name(env: str, test: str, correction: str, stop: str, seed: int) -> str:
 
 def truth_subset(run, count: int) -> list[int]:
     """Up to count/2 searches with a valid candidate and the rest without, evenly spaced in each group."""
-    searches = run.searches()
+    searches = run.searches
     found = [i for i, s in enumerate(searches) if s.result.found]
     other = [i for i, s in enumerate(searches) if not s.result.found]
 
@@ -90,7 +90,7 @@ def truth_subset(run, count: int) -> list[int]:
 def analyse(path: Path, env: str, truth_count: int, episodes: int) -> dict:
     run = replay.open(path)
     c = run.config
-    out: dict = {"iterations": run.n_iterations, "searches": len(run.searches()), "splits": len(run.splits)}
+    out: dict = {"iterations": run.n_iterations, "searches": len(run.searches), "splits": len(run.splits)}
     ev = run.evaluation
     out["J"], out["J_ci95"] = ev.J, [ev.ci95_low, ev.ci95_high]
     out["parameters"] = int(run.params_at(run.n_iterations).size)
@@ -107,7 +107,7 @@ def analyse(path: Path, env: str, truth_count: int, episodes: int) -> dict:
     t0 = time.perf_counter()
     per_search = []
     for index in truth_subset(run, truth_count):
-        s = run.searches()[index]
+        s = run.searches[index]
         t = search_truth(run, index, episodes)
         g = search_gradients(run, s)
         decisions = {}

@@ -176,7 +176,7 @@ def test_calibrate_on_a_record(retry_record):
     run = replay.open(retry_record)
     c = calibrate(run, draws=50, seed=4)
     d = c.summary()
-    searches = run.searches()
+    searches = run.searches
     assert d["searches"] == len(searches) > 3 and d["applied_splits"] == len(run.splits) > 0
     for x, s in zip(c.searches, searches):  # the recorded test re-run on the recomputed gradients
         assert x.observed_valid == x.recorded_valid == int(s.result.test.valid.sum())
@@ -201,7 +201,7 @@ def test_calibrate_on_a_record(retry_record):
 def test_search_gradients_use_the_records_zero_rule():
     """On the old Minigolf record the recomputed exact-rule zeros reproduce the recorded angle counts."""
     run = replay.open(REPO / "tests" / "data" / "legacy-minigolf-gaps.mcap")
-    for s in run.searches():
+    for s in run.searches:
         g = search_gradients(run, s)
         usable = (~(g.zero_left | g.zero_right)).sum(axis=1)
         np.testing.assert_array_equal(usable, s.result.test.n_angles)
@@ -228,8 +228,8 @@ def test_truth_agrees_with_the_exact_lqr_gradient(which, lqr2d_record):
     """The search at a one-region policy (a = theta + sigma eps everywhere): E g_l + E g_r is the
     exact gradient of J at theta (gaps.lqr_exact), within 4 standard errors, for every candidate."""
     run = replay.open(SAMPLE if which == "lqr1d" else lqr2d_record)
-    index = next(i for i, s in enumerate(run.searches()) if run.partition_at(s.iteration).n_regions == 1)
-    s = run.searches()[index]
+    index = next(i for i, s in enumerate(run.searches) if run.partition_at(s.iteration).n_regions == 1)
+    s = run.searches[index]
     c = run.config
     theta = run.params_at(s.iteration)
     env = make_env(c.env)
@@ -255,7 +255,7 @@ def test_truth_exact_under_seed_and_tables_add_up():
     table = d["confusion"]
     assert sum(v for row in table.values() for v in row.values()) == d["candidates"] == 100
     assert table["valid"]["yes"] + table["valid"]["no"] + table["valid"]["undetermined"] == sum(
-        int(s.result.test.valid.sum()) for s in run.searches())
+        int(s.result.test.valid.sum()) for s in run.searches)
     for s in a.searches:
         assert 1 <= s.chosen_rank <= len(s.candidates)
         for cand in s.candidates:
@@ -268,7 +268,7 @@ def test_truth_exact_under_seed_and_tables_add_up():
 
 def test_truth_improvement_uses_adams_preconditioner(retry_record):
     run = replay.open(retry_record)
-    s = run.searches()[0]
+    s = run.searches[0]
     t = search_truth(run, 0, episodes=2000)
     assert t.step.startswith("Adam")
     state = run.iteration(s.iteration - 1).optimizer_state

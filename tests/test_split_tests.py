@@ -273,7 +273,7 @@ def test_inner_product_training_records_and_rechecks(ip_record):
         np.testing.assert_array_equal(t.valid, np.isfinite(t.p_adjusted) & (t.p_adjusted < IP_HOLM.alpha))
     run = replay.open(path)
     assert run.config.split_test == "inner-product" and run.started.split_test.test == "inner-product"
-    recorded = run.searches()
+    recorded = run.searches
     assert recorded[0].settings.correction == "holm"
     np.testing.assert_array_equal(recorded[0].result.test.inner_product, searches[0].result.test.inner_product)
     report = replay.recheck(run)
@@ -286,7 +286,7 @@ def test_recheck_notices_a_swapped_test(ip_record, tmp_path):
     path, _ = ip_record
     run = replay.open(path)
     flips = 0
-    for i in range(len(run.searches())):
+    for i in range(len(run.searches)):
         w = replay.whatif(run, i)
         assert not w.flips.size and w.result.found == w.recorded.found  # recorded settings reproduce
         w2 = replay.whatif(run, i, split_test="angles", correction="none")
