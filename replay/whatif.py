@@ -133,7 +133,10 @@ def plot_whatif(w: WhatIf, path) -> None:
     by_angle = all((t, c) == ("angles", "none") for t, c in ((w.split_test, w.correction),
                                                             (w.recorded_test, w.recorded_correction)))
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
-    below = -0.35 if by_angle else 10.0 ** -17  # where untested / undefined candidates are drawn, apart from the rest
+    p_values = [r.test.p_adjusted for r in (w.recorded, w.result) if r.test.p_adjusted is not None]
+    finite = np.concatenate([p[np.isfinite(p)] for p in p_values] + [np.ones(1)])
+    p_floor = min(1e-3, 0.3 * max(float(finite.min()), 1e-300))
+    below = -0.35 if by_angle else p_floor / 10  # where untested / undefined candidates are drawn, apart from the rest
     styles = (("recorded", w.recorded, dict(marker="o", s=46, facecolors="none", linewidths=1.3)),
               ("what-if", w.result, dict(marker="x", s=22, linewidths=1.0)))
     for name, r, style in styles:
@@ -144,7 +147,7 @@ def plot_whatif(w: WhatIf, path) -> None:
         else:  # records before issue 11, part 4 have no p-values: all drawn as untested
             value = r.test.p_adjusted if r.test.p_adjusted is not None else np.full(len(stat), np.nan)
             defined = np.isfinite(value)
-            value = np.maximum(value, 10.0 ** -15)
+            value = np.maximum(value, p_floor)
         colour = np.where(r.test.valid, "tab:green", np.where(defined, "tab:red", "tab:gray"))
         colour_kw = "edgecolors" if style.get("facecolors") == "none" else "c"
         top.scatter(r.thresholds, stat, **{colour_kw: colour}, **style,
@@ -166,16 +169,16 @@ def plot_whatif(w: WhatIf, path) -> None:
     else:
         bottom.set_yscale("log")
         bottom.axhline(w.alpha, color="k", lw=0.8)
-        bottom.axhline(10.0 ** -16, color="0.7", lw=0.6, ls=":")
+        bottom.axhline(p_floor / 3, color="0.7", lw=0.6, ls=":")
         bottom.text(x0, w.alpha, " alpha: valid below", va="bottom", fontsize=8)
         bottom.text(x0, below, " not tested (too little support)", va="bottom", fontsize=8, color="0.4")
-        bottom.set_ylim(10.0 ** -18, 2.0)
+        bottom.set_ylim(below / 3, 2.0)
         bottom.set_ylabel("p-value after the correction")
     top.set_ylabel("||g_left|| + ||g_right||")
     bottom.set_xlabel(f"threshold on axis {w.axis} (region {w.region})")
-    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}; test "
-                  f"{w.recorded_test}/{w.recorded_correction} recorded, {w.split_test}/{w.correction} what-if\n"
-                  f"green valid, red invalid, grey untested or undefined; circles recorded, crosses what-if", fontsize=9)
+    top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}\n"
+                  f"circles recorded ({w.recorded_test}/{w.recorded_correction}), crosses what-if "
+                  f"({w.split_test}/{w.correction}); green valid, red invalid, grey untested", fontsize=9)
     top.legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
