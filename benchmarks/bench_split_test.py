@@ -32,6 +32,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 import replay  # noqa: E402
+from bench_core import per_call  # noqa: E402  (benchmarks/ is the script's directory)
 from gaps import Config, train  # noqa: E402
 from gaps.envs import make_env  # noqa: E402
 from gaps.gpomdp import estimate_gradient  # noqa: E402
@@ -45,17 +46,6 @@ from replay.calibrate import calibrate  # noqa: E402
 from replay.truth import search_truth  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def per_call(fn, calls: int, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        times.append((time.perf_counter() - t0) / calls)
-    return statistics.median(times)
 
 
 def record(path: Path, config: Config) -> Path:
