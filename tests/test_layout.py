@@ -51,3 +51,14 @@ def test_format_document_covers_every_topic_and_field():
         section = doc.split(f"### {kind}\n", 1)[1].split("\n### ", 1)[0]
         for name, _ in fields:
             assert f"`{name}`" in section, f"{kind}.{name} is not documented"
+
+
+def test_top_level_is_as_agreed():
+    allowed = {"pyproject.toml", "gaps", "recorders", "replay", "tests", "recordings", "docs", "benchmarks",
+               "README.md", "Makefile", "constraints.txt", ".ci", ".gitignore"}
+    import subprocess  # noqa: PLC0415
+
+    tracked = subprocess.run(["git", "-C", str(REPO), "ls-files"], capture_output=True, text=True).stdout.split()
+    if not tracked:  # not a git checkout
+        return
+    assert {path.split("/")[0] for path in tracked} <= allowed

@@ -1,6 +1,6 @@
 """How much did the exact-zero fix (issue 11, part 1) change on Minigolf?
 
-    .venv/bin/python studies/exact_zeros.py [--seeds 0-8] [--iterations 100]
+    .venv/bin/python benchmarks/studies/exact_zeros.py [--seeds 0-8] [--iterations 100]
 
 Trains short Minigolf GAPS runs (preset, attempts forced every 10 iterations, retries) with
 the current convention (centred baseline, rounding-bound zero rule), then re-decides every
@@ -46,7 +46,7 @@ def main() -> None:
             path = Path(tmp) / f"minigolf-{seed}.mcap"
             config = Config(env="minigolf", algo="gaps", iterations=args.iterations, max_epoch_iterations=10,
                             expansion_retries=1000, seed=seed, eval_episodes=0)
-            rec = McapRecorder(path, command_line=["studies/exact_zeros.py"])
+            rec = McapRecorder(path, command_line=["benchmarks/studies/exact_zeros.py"])
             train(config, rec)
             rec.close()
             run = replay.open(path)

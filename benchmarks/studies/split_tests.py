@@ -1,7 +1,7 @@
 """The split-test study of issue 11 (docs/split-test-study.md): calibration, power, final J.
 
-    .venv/bin/python studies/split_tests.py run [--out DIR] [--envs lqr1d,lqr2d,minigolf] [--seeds 0-4]
-    .venv/bin/python studies/split_tests.py report [--out DIR] > tables.md
+    .venv/bin/python benchmarks/studies/split_tests.py run [--out DIR] [--envs lqr1d,lqr2d,minigolf] [--seeds 0-4]
+    .venv/bin/python benchmarks/studies/split_tests.py report [--out DIR] > tables.md
 
 `run` trains every (env, test, stop rule, seed) of the matrix below sequentially (one process,
 one core: set OMP/OPENBLAS threads to 1 before numpy loads), records each run to DIR, and
@@ -143,7 +143,7 @@ def cmd_run(args) -> int:
                                     expansion_retries=retries, **ENVS[env])
                     path = out / f"{name}.mcap"
                     t0 = time.perf_counter()
-                    rec = McapRecorder(path, force=True, command_line=["studies/split_tests.py", name])
+                    rec = McapRecorder(path, force=True, command_line=["benchmarks/studies/split_tests.py", name])
                     try:
                         train(config, rec)
                     finally:
