@@ -23,7 +23,7 @@ from gaps.rollout import Batch
 from gaps.split_search import SplitSearchResult
 from gaps.split_test import SplitTest, legacy_settings
 
-from .schema import CLASSES, FORMAT_VERSION, FormatError, decode_array, encode_array
+from .schema import CLASSES, FORMAT_VERSION, FormatError, decode_array, encode_array, index_dtype, set_array
 
 _TEST_FIELDS = ("n_angles", "resultant_length", "rayleigh_statistic", "rayleigh_p", "mean_angle", "ci_low", "ci_high", "valid")
 # Statistics added by issue 11, part 4: records written before lack them (they decode as None).
@@ -126,34 +126,36 @@ def decode_run_started(msg) -> RunStarted:
 
 
 def encode_iteration(e: IterationDone, record_dtype: str, with_batch: bool = True) -> dict[str, object]:
-    """The per-iteration messages, keyed by topic (the batch only `with_batch`)."""
-    b = e.batch
+    """The per-iteration messages, keyed by topic (the batch only `with_batch`). Arrays are filled
+    in place (`set_array`): this runs once per iteration, on the training thread. Regions are
+    stored in the narrowest unsigned dtype that holds them (|u1 up to 255 regions); readers widen
+    them to int64."""
     k = e.iteration
-    messages = {
-        "/iteration/scalars": CLASSES["IterationScalars"](
-            iteration=k, epoch=e.epoch, J=e.J, J_stderr=e.J_stderr, grad_norm=e.grad_norm,
-            convergence_statistic=e.convergence_statistic, n_regions_before=e.n_regions_before,
-            n_regions_after=e.n_regions_after, n_params_before=len(e.params_before),
-            n_params_after=len(e.params_after), step_size=e.step_size, seed_spawn_key=list(e.seed_spawn_key),
-        ),
-        "/iteration/batch": CLASSES["IterationBatch"](
-            iteration=k, states=encode_array(b.states, record_dtype), actions=encode_array(b.actions, record_dtype),
-            rewards=encode_array(b.rewards), alive=encode_array(b.alive), regions=encode_array(b.regions),
-        ),
-        "/iteration/gradient": CLASSES["IterationGradient"](
-            iteration=k, grad_mean=encode_array(e.grad_mean), grad_per_trajectory=encode_array(e.grad_per_trajectory),
-            baseline=encode_array(e.baseline),
-        ),
-        "/iteration/update": CLASSES["IterationUpdate"](
-            iteration=k, params_before=encode_array(e.params_before), grad_applied=encode_array(e.grad_applied),
-            params_after=encode_array(e.params_after),
-            optimizer_state=[
-                CLASSES["NamedArray"](name=name, array=encode_array(v)) for name, v in sorted(e.optimizer_state.items())
-            ],
-        ),
-    }
-    if not with_batch:
-        del messages["/iteration/batch"]
+    messages = {"/iteration/scalars": CLASSES["IterationScalars"](
+        iteration=k, epoch=e.epoch, J=e.J, J_stderr=e.J_stderr, grad_norm=e.grad_norm,
+        convergence_statistic=e.convergence_statistic, n_regions_before=e.n_regions_before,
+        n_regions_after=e.n_regions_after, n_params_before=len(e.params_before),
+        n_params_after=len(e.params_after), step_size=e.step_size, seed_spawn_key=e.seed_spawn_key,
+    )}
+    if with_batch:
+        b = e.batch
+        batch = messages["/iteration/batch"] = CLASSES["IterationBatch"](iteration=k)
+        set_array(batch.states, b.states, record_dtype)
+        set_array(batch.actions, b.actions, record_dtype)
+        set_array(batch.rewards, b.rewards)
+        set_array(batch.alive, b.alive)
+        set_array(batch.regions, b.regions, index_dtype(b.regions))
+    gradient = messages["/iteration/gradient"] = CLASSES["IterationGradient"](iteration=k)
+    set_array(gradient.grad_mean, e.grad_mean)
+    set_array(gradient.grad_per_trajectory, e.grad_per_trajectory)
+    set_array(gradient.baseline, e.baseline)
+    update = messages["/iteration/update"] = CLASSES["IterationUpdate"](iteration=k)
+    set_array(update.params_before, e.params_before)
+    set_array(update.grad_applied, e.grad_applied)
+    set_array(update.params_after, e.params_after)
+    for name, v in sorted(e.optimizer_state.items()):
+        state = update.optimizer_state.add(name=name)
+        set_array(state.array, v)
     return messages
 
 
@@ -177,7 +179,8 @@ def decode_iteration(parts: dict[str, object]) -> IterationDone:
         iteration=int(s.iteration),
         epoch=int(s.epoch),
         seed_spawn_key=tuple(int(x) for x in s.seed_spawn_key),
-        batch=None if b is None else Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive", "regions"))),
+        batch=None if b is None else Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive")),
+                                           _regions(b, where)),
         grad_mean=_arr(g, "grad_mean", where),
         grad_per_trajectory=_arr(g, "grad_per_trajectory", where),
         baseline=_arr(g, "baseline", where),
@@ -190,6 +193,14 @@ def decode_iteration(parts: dict[str, object]) -> IterationDone:
         n_regions_after=int(s.n_regions_after),
         step_size=s.step_size,
     )
+
+
+def _regions(batch, where: str) -> np.ndarray:
+    """The batch's regions as int64, whatever integer dtype the record holds them in."""
+    regions = _arr(batch, "regions", where)
+    if regions.dtype.kind not in "iu":
+        raise FormatError(f"{where}.regions: dtype {regions.dtype.str} is not an integer type")
+    return regions.astype(np.int64, copy=False)
 
 
 def encode_split_search(e: SplitSearched):

@@ -163,16 +163,40 @@ class FormatError(ValueError):
     """A record that does not follow the format; the message says what and where."""
 
 
-def encode_array(a: np.ndarray, dtype: str | None = None) -> "CLASSES['Array']":
-    """An Array message holding `a` exactly (or cast to `dtype`, e.g. '<f4')."""
-    a = np.asarray(a, order="C")  # (np.ascontiguousarray would turn 0-d arrays into 1-d)
-    if dtype is not None:
+def _recordable(a, dtype: str | None) -> np.ndarray:
+    a = np.asarray(a)  # tobytes() below is C order whatever the layout
+    if dtype is not None and a.dtype.str != dtype:
         a = a.astype(dtype)
+    if a.dtype.str in ALLOWED_DTYPES:  # little-endian or byte-order free (the common case: no copy)
+        return a
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
     if a.dtype.str not in ALLOWED_DTYPES:
         raise FormatError(f"dtype {a.dtype.str} cannot be recorded")
-    return CLASSES["Array"](dtype=a.dtype.str, shape=list(a.shape), data=a.tobytes())
+    return a
+
+
+def encode_array(a: np.ndarray, dtype: str | None = None) -> "CLASSES['Array']":
+    """An Array message holding `a` exactly (or cast to `dtype`, e.g. '<f4')."""
+    a = _recordable(a, dtype)
+    return CLASSES["Array"](dtype=a.dtype.str, shape=a.shape, data=a.tobytes())
+
+
+def set_array(field, a: np.ndarray, dtype: str | None = None) -> None:
+    """Fill the Array field `field` of a message (e.g. `msg.states`) as encode_array would, in place
+    (the same bytes, without copying a finished Array message into its parent)."""
+    a = _recordable(a, dtype)
+    field.dtype = a.dtype.str
+    field.shape.extend(a.shape)
+    field.data = a.tobytes()
+
+
+def index_dtype(a: np.ndarray) -> str:
+    """The narrowest recordable dtype that holds every value of the integer array `a` exactly."""
+    if a.size == 0 or a.min() < 0:
+        return "<i8"
+    top = int(a.max())
+    return "|u1" if top <= 0xFF else ("<u4" if top <= 0xFFFFFFFF else "<i8")
 
 
 def decode_array(msg, where: str = "array") -> np.ndarray:

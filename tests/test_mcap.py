@@ -140,8 +140,10 @@ def test_refuses_to_overwrite(tmp_path):
     with pytest.raises(RecordingExists):
         McapRecorder(path)
     assert path.read_bytes() == b"precious"
-    McapRecorder(path, force=True).close()
-    assert path.read_bytes() != b"precious"
+    McapRecorder(path, force=True).close()  # never started: the old file is only replaced by a run that starts
+    assert path.read_bytes() == b"precious"
+    record_run(path, Config(env="lqr1d", iterations=2), force=True)
+    assert read_recording(path).complete
 
 
 def test_cli_writes_refuses_and_forces(tmp_path):
