@@ -22,6 +22,26 @@ AXIS_ORDERS = ("round-robin", "shuffle")
 
 MEMORY_BUDGET = 16 * 2**30  # the machines this is built for have 24 GiB
 
+# The largest value of each integer setting that every place it goes can hold: the record's
+# protobuf fields (recorders/schema.py), numpy's int64 and the Rerun view's properties. Checked
+# by `validate`, so that nothing is written for a run that could not be recorded to its end.
+_UINT32, _INT63 = 2**32 - 1, 2**63 - 1
+LIMITS: dict[str, tuple[int, str]] = {
+    "iterations": (_UINT32 - 1, "region counts are recorded as uint32 and grow by at most one per iteration"),
+    "batch": (_UINT32, "trajectory indices are recorded as uint32 counts"),
+    "horizon": (_UINT32, "time steps are recorded as uint32 counts"),
+    "candidates": (_UINT32, "recorded as uint32 (SplitSearch.candidates_setting)"),
+    "min_angles": (_UINT32, "recorded as uint32 (SplitSearch.min_angles)"),
+    "max_splits": (_INT63, "compared with numpy int64 counts"),
+    "expansion_retries": (_INT63, "compared with numpy int64 counts"),
+    "convergence_window": (_UINT32, "a window longer than any run"),
+    "max_epoch_iterations": (_INT63, "compared with numpy int64 counts"),
+    "seed": (_INT63, "recorded as uint64 (RunStarted.seed) and shown as int64 by the Rerun view"),
+    "threads": (1024, "a thread pool larger than any machine's cores only adds overhead"),
+}
+# Settings that cannot change what a run computes (only how fast): `gaps replay diff` reports them apart.
+RESULT_NEUTRAL = ("threads",)
+
 
 class ConfigError(ValueError):
     """An invalid setting; the message is one line meant for the user."""
@@ -145,6 +165,10 @@ class Config:
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
+        for name, (limit, why) in LIMITS.items():
+            value = getattr(self, name)
+            if value is not None and value > limit:
+                raise ConfigError(f"{name} must be <= {limit} ({why}); got {value}")
         self._check_resources(env)
 
     def _check_types(self) -> None:

@@ -10,18 +10,21 @@ from __future__ import annotations
 
 import io
 import os
+import stat
 import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import lz4.frame
 import zstandard
 from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from gaps.events import Event, IterationDone, RunStarted
 
@@ -32,6 +35,7 @@ MAGIC = b"\x89MCAP0\r\n"
 RECORD_SIZE_LIMIT = 1 << 31  # refuse records above 2 GiB instead of allocating them
 MAX_CHUNK_BYTES = 1 << 28  # one iteration per chunk: an Ant-size iteration is ~6 MB uncompressed
 MAX_COMPRESSION_RATIO = 200  # our data compresses by 1.1-3x; far more is a decompression bomb
+MAX_ZSTD_WINDOW = 1 << 23  # zstd level 3 (our writer) uses windows of at most 2 MiB; refuse frames needing more
 
 
 class RecordingError(ValueError):
@@ -56,15 +60,62 @@ class Recording:
 
 
 def open_mcap(path: Path):
+    """The file at `path`, validated as every reader of a record needs it: a regular file (never
+    blocks on a FIFO), the MCAP magic, and -- when the file has a footer -- the footer and the
+    CRC of the summary section. Raises RecordingError with one line for the user."""
     try:
-        stream = open(path, "rb")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as e:
         raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
-    if stream.read(len(MAGIC)) != MAGIC:
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a directory" if stat.S_ISDIR(st.st_mode) else ("a FIFO" if stat.S_ISFIFO(st.st_mode)
+                                                                  else "not a regular file")
+            raise RecordingError(f"{path}: {kind}; a recording is a regular .mcap file")
+        if hasattr(os, "O_NONBLOCK"):
+            os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    stream = os.fdopen(fd, "rb")
+    try:
+        if stream.read(len(MAGIC)) != MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file")
+        _check_footer(path, stream, st.st_size)
+    except BaseException:
         stream.close()
-        raise RecordingError(f"{path}: not an MCAP file")
+        raise
     stream.seek(0)
     return stream
+
+
+def _decompress(chunk: Chunk, where: str) -> bytes:
+    """The chunk's records, inflated with a hard bound: decompression stops one byte past the
+    declared size, so a crafted chunk costs at most that (itself bounded) and is refused."""
+    size = chunk.uncompressed_size
+    try:
+        if chunk.compression == "zstd":
+            decompressor = zstandard.ZstdDecompressor(max_window_size=MAX_ZSTD_WINDOW)
+            with decompressor.stream_reader(chunk.data) as reader:
+                data = reader.read(size + 1)
+        elif chunk.compression == "lz4":
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
+        elif chunk.compression == "":
+            data = chunk.data
+        else:
+            raise FormatError(f"{where}: unknown chunk compression {chunk.compression[:20]!r}")
+    except (zstandard.ZstdError, RuntimeError, ValueError, MemoryError) as e:  # RuntimeError: lz4's decoder
+        if isinstance(e, FormatError):
+            raise
+        raise FormatError(f"{where}: chunk cannot be decompressed ({type(e).__name__})") from None
+    if len(data) != size:
+        got = "more" if len(data) > size else str(len(data))
+        raise FormatError(f"{where}: chunk inflates to {got} bytes but declares {size}")
+    crc = zlib.crc32(data)
+    if crc != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    return data
 
 
 def _chunk_records(chunk: Chunk, where: str) -> list:
@@ -80,17 +131,28 @@ def _chunk_records(chunk: Chunk, where: str) -> list:
         raise FormatError(f"{where}: chunk claims a compression ratio above {MAX_COMPRESSION_RATIO}")
     if chunk.uncompressed_crc == 0:
         raise FormatError(f"{where}: chunk without CRC")
+    data = _decompress(chunk, where)
+    stream, records = ReadDataStream(io.BytesIO(data)), []
     try:
-        return breakup_chunk(chunk, validate_crc=True)
-    except (zstandard.ZstdError, RuntimeError, ValueError) as e:  # RuntimeError: lz4's decoder
-        if isinstance(e, CRCValidationError):
-            raise
-        raise FormatError(f"{where}: chunk cannot be decompressed ({type(e).__name__})") from None
+        while stream.count < len(data):
+            opcode, length = stream.read1(), stream.read8()
+            if opcode == Opcode.CHANNEL:
+                records.append(Channel.read(stream))
+            elif opcode == Opcode.MESSAGE:
+                records.append(Message.read(stream, length))
+            elif opcode == Opcode.SCHEMA:
+                records.append(Schema.read(stream))
+            else:
+                stream.read(length)  # a record type this reader does not use
+    except (EndOfFile, struct.error, UnicodeDecodeError) as e:
+        raise FormatError(f"{where}: malformed records inside the chunk ({type(e).__name__})") from None
+    return records
 
 
 def iter_records(stream):
     """Every record of the stream in file order, chunks opened (CRC-checked) in place."""
-    reader = StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=RECORD_SIZE_LIMIT)
+    limit = min(RECORD_SIZE_LIMIT, os.fstat(stream.fileno()).st_size)  # no record is larger than its file
+    reader = StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=limit)
     for record in reader.records:
         if isinstance(record, Chunk):
             yield from _chunk_records(record, "chunk")
@@ -182,11 +244,11 @@ class IndexedReader:
                 records = _chunk_records(chunk, f"chunk at offset {ci.chunk_start_offset}")
             except CRCValidationError:
                 raise RecordingError(f"{self.path}: CRC check failed in the chunk at offset {ci.chunk_start_offset}") from None
+            except FormatError as e:
+                raise RecordingError(f"{self.path}: {e}") from None
             except (EndOfFile, struct.error, McapError, OSError, MemoryError, ValueError) as e:
                 raise RecordingError(f"{self.path}: unreadable chunk at offset {ci.chunk_start_offset} "
                                      f"({type(e).__name__})") from None
-            except FormatError as e:
-                raise RecordingError(f"{self.path}: {e}") from None
             for r in records:
                 if isinstance(r, Message) and r.channel_id in wanted:
                     if (start is None or r.log_time >= start) and (end is None or r.log_time < end):
@@ -208,7 +270,6 @@ def open_indexed(path: str | Path) -> IndexedReader | None:
         stream.close()
         return None
     try:
-        _check_summary_crc(path, stream)
         return IndexedReader(path, stream, summary)
     except RecordingError:
         stream.close()
@@ -218,20 +279,34 @@ def open_indexed(path: str | Path) -> IndexedReader | None:
 FOOTER_TAIL = 1 + 8 + 8 + 8 + 4 + len(MAGIC)  # opcode, length, summary_start, summary_offset_start, crc, magic
 
 
-def _check_summary_crc(path: Path, stream) -> None:
-    """The footer's CRC over the summary section (mcap's own reader does not check it)."""
-    size = os.fstat(stream.fileno()).st_size
+def _check_footer(path: Path, stream, size: int) -> None:
+    """A file that ends with the closing magic has a footer: check it and the CRC over the summary
+    section (mcap's own reader checks neither). A file cut short (no closing magic) is left to the
+    front-to-back reader."""
+    if size < len(MAGIC) + FOOTER_TAIL:
+        return
     stream.seek(size - FOOTER_TAIL)
     tail = stream.read(FOOTER_TAIL)
-    summary_start, _, crc = struct.unpack("<QQI", tail[9:29])
+    if tail[-len(MAGIC):] != MAGIC:
+        return
+    opcode, length, summary_start, _, crc = struct.unpack("<BQQQI", tail[:29])
+    if opcode != Opcode.FOOTER or length != 8 + 8 + 4:
+        raise RecordingError(f"{path}: the footer is damaged")
     if crc == 0:
         raise RecordingError(f"{path}: the summary has no CRC")
-    end = size - len(MAGIC) - 4
-    if not 0 < summary_start <= end or end - summary_start > RECORD_SIZE_LIMIT:
+    end = size - len(MAGIC) - 4  # the CRC covers the summary and the footer up to the CRC itself
+    if not len(MAGIC) < summary_start <= end:
         raise RecordingError(f"{path}: the footer points outside the file")
     stream.seek(summary_start)
-    if zlib.crc32(stream.read(end - summary_start)) != crc:
-        raise RecordingError(f"{path}: CRC check failed in the summary section (index, statistics, metadata index)")
+    computed, left = 0, end - summary_start
+    while left:
+        block = stream.read(min(left, 1 << 20))
+        if not block:
+            raise RecordingError(f"{path}: the file ends inside its summary")
+        computed, left = zlib.crc32(block, computed), left - len(block)
+    if computed != crc:
+        raise RecordingError(f"{path}: CRC check failed in the summary section (index, statistics, metadata index) "
+                             "or the footer")
 
 
 def _dispatch(rec: Recording, topic: str, msg, parts, started):

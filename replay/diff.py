@@ -13,6 +13,7 @@ from mcap.records import Channel, Message, Metadata
 
 from mcap.stream_reader import CRCValidationError
 
+from gaps.config import RESULT_NEUTRAL
 from recorders.mcap_reader import RecordingError, iter_records, open_mcap
 from recorders.schema import FORMAT_VERSION, NS_PER_ITERATION, WALL_CLOCK_TOPIC, FormatError
 
@@ -24,10 +25,12 @@ class DiffResult:
     topic: str | None = None
     detail: str = ""
     config_differences: dict | None = None  # setting -> [value in A, value in B]
+    neutral_differences: dict | None = None  # the same for settings that cannot change results (threads)
 
     def as_dict(self) -> dict:
         return {"identical": self.identical, "iteration": self.iteration, "topic": self.topic, "detail": self.detail,
-                "config_differences": self.config_differences or {}}
+                "config_differences": self.config_differences or {},
+                "neutral_differences": self.neutral_differences or {}}
 
 
 START_TOPICS = ("/run/started",)  # compared through the config, reported separately
@@ -87,18 +90,21 @@ def _first_difference(left, right) -> DiffResult | None:
 
 def diff(a: str | Path, b: str | Path) -> DiffResult:
     """Identical, or the first iteration and topic where two recordings' data differ, plus the
-    settings whose values differ."""
+    settings whose values differ. Settings that cannot change results (`gaps.config.RESULT_NEUTRAL`:
+    threads) are reported apart and do not make two records different."""
     config_a: dict = {}
     config_b: dict = {}
     first = _first_difference(_messages(Path(a), config_a), _messages(Path(b), config_b))
     for path, config in ((a, config_a), (b, config_b)):
         if not config:
             raise RecordingError(f"{path}: no gaps.run metadata; not a GAPS recording")
-    settings = {k: [config_a.get(k), config_b.get(k)] for k in sorted(set(config_a) | set(config_b))
-                if config_a.get(k) != config_b.get(k)}
+    differ = {k: [config_a.get(k), config_b.get(k)] for k in sorted(set(config_a) | set(config_b))
+              if config_a.get(k) != config_b.get(k)}
+    neutral = {k: v for k, v in differ.items() if k in RESULT_NEUTRAL}
+    settings = {k: v for k, v in differ.items() if k not in RESULT_NEUTRAL}
     if first is None and not settings:
-        return DiffResult(True)
+        return DiffResult(True, neutral_differences=neutral)
     if first is None:
         first = DiffResult(False, -1, "/run/started", "only the settings differ")
-    first.config_differences = settings
+    first.config_differences, first.neutral_differences = settings, neutral
     return first
