@@ -235,10 +235,12 @@ class RerunRecorder:
     state axes of the partition view when the state has more than two dimensions; color_by: what
     fills a region of a 2-D partition: "norm" (|action mean|) or an action component index;
     metadata: the run's metadata records as in the MCAP file (`gaps.run`, `gaps.versions`;
-    default: this process's, see `live_metadata`, with `command_line`); flush_seconds /
-    flush_iterations: buffered rows are sent at least this often (None: never by time, so that
-    the chunking, too, depends only on the events); background: write the .rrd in a child
-    process (True for `gaps train`), or in this process (the default).
+    default: this process's, see `live_metadata`, with `command_line`); flush_iterations /
+    flush_seconds: buffered rows are sent at least this often (flush_seconds=None, the default:
+    never by time, so that the chunking, too, depends only on the events and two runs of one
+    command give views `rerun rrd compare --unordered` accepts); background: write the .rrd in a
+    child process (True for `gaps train`), or in this process (the default). The .rrd is written
+    whole when the run ends (`recorders.rerun_rrd.RrdWriter.close`): complete, or absent.
     """
 
     def __init__(
@@ -254,7 +256,7 @@ class RerunRecorder:
         color_by: str | int = "norm",
         metadata: dict[str, dict[str, str]] | None = None,
         command_line: list[str] | None = None,
-        flush_seconds: float | None = 1.0,
+        flush_seconds: float | None = None,
         flush_iterations: int = 1000,
         recording_id: str | None = None,
         background: bool = False,
@@ -271,7 +273,7 @@ class RerunRecorder:
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"directory {self.path.parent} does not exist")
         options = dict(path=str(self.path), flush_seconds=flush_seconds, flush_iterations=flush_iterations,
-                       recording_id=recording_id, color_by=color_by)
+                       recording_id=recording_id, color_by=color_by, force=force)
         self._closed = False
         self._child = None
         self._writer = None
@@ -321,6 +323,13 @@ class RerunRecorder:
             code = self._child.wait()
             if code != 0 and not self.error:
                 self.error = f"the Rerun writer for {self.path} failed (exit {code}): {self._child_error()}"
+
+    def discard(self) -> None:
+        """Close without writing anything: no .rrd appears (an existing one stays as it was)."""
+        if self._writer is not None and not self._closed:
+            self._closed = True
+            self._writer.discard()
+        self.close()  # a child that never got the run's start writes nothing either
 
     def _child_error(self) -> str:
         self._child.wait()

@@ -7,7 +7,10 @@ separate x and y scales, and the frame, grid, tick marks and tick labels are dra
 Series, bars and text use Rerun's own plots (time series, bar charts), which have real axes.
 
 Per-iteration rows are buffered and sent in columns (`send_columns`), one call per entity,
-every `flush_seconds` / `flush_iterations` and at the end. This module imports neither `gaps`
+every `flush_iterations` (and `flush_seconds`, if set) and at the end. The SDK encodes the
+recording in memory (`binary_stream`); `close()` writes it whole through
+`recorders.output.OutputFile`: beside the target, every write checked, the SDK's flush bounded
+by `FLUSH_TIMEOUT`, renamed into place once complete. A .rrd is complete or absent, never cut. This module imports neither `gaps`
 nor the Rerun SDK at module level (the SDK is imported when a writer is created): `python -m recorders.rerun_rrd` is the writer
 process of `gaps train` (frames on stdin, see `rerun_recorder.write_frame`), and it starts
 reading its pipe before it imports the SDK, so the training process never waits for it.
@@ -15,6 +18,7 @@ reading its pipe before it imports the SDK, so the training process never waits 
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -27,6 +31,8 @@ import time
 import uuid
 
 import numpy as np
+
+from .output import OutputFile
 
 
 APPLICATION_ID = "gaps"
@@ -253,16 +259,22 @@ class Rows:
 
 # -- the writer ---------------------------------------------------------------------------------
 
-class RrdWriter:
-    """Receives frames (`frame(kind, fields)`) and writes the .rrd; `close()` writes the footer."""
+FLUSH_TIMEOUT = 60.0  # seconds the SDK may take to finish encoding the recording at close before it is an error
 
-    def __init__(self, path: str, *, metadata: dict, flush_seconds: float | None = 1.0, flush_iterations: int = 1000,
-                 recording_id: str | None = None, color_by: str | int = "norm") -> None:
+
+class RrdWriter:
+    """Receives frames (`frame(kind, fields)`); `close()` writes the .rrd (raises OSError naming the
+    file if it cannot: then nothing is written, and an existing file stays as it was)."""
+
+    def __init__(self, path: str, *, metadata: dict, flush_seconds: float | None = None, flush_iterations: int = 1000,
+                 recording_id: str | None = None, color_by: str | int = "norm", force: bool = False) -> None:
         import rerun as rr  # noqa: PLC0415 - only the process that writes the .rrd pays for the SDK
         import rerun.blueprint as rrb  # noqa: PLC0415
 
         self._rr, self._rrb = rr, rrb
         self.path = path
+        self._output = OutputFile.create(path, force=force)  # an existing file is held (locked) until close
+        self._stream = None
         self.metadata = metadata or {}
         self.flush_seconds = math.inf if flush_seconds is None else flush_seconds
         self.flush_iterations = flush_iterations
@@ -285,12 +297,35 @@ class RrdWriter:
         getattr(self, "_" + kind)(f)
 
     def close(self) -> None:
-        if self._rec is None:
-            return
-        self._flush()
-        self._rec.flush()
-        self._rec.disconnect()  # writes the footer
-        self._rec = None
+        try:
+            if self._rec is None:
+                return
+            self._flush()
+            rec, self._rec = self._rec, None
+            try:
+                rec.flush(timeout_sec=FLUSH_TIMEOUT)
+                rec.disconnect()  # ends the stream with the .rrd footer
+                data = self._stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT) or b""
+            except RuntimeError as e:  # the SDK's timeout, or a failed flush
+                raise OSError(errno.ETIMEDOUT, f"the Rerun SDK did not finish the recording ({e}); nothing was written",
+                              self.path) from None
+            try:
+                self._output.write(data)
+                self._output.publish()
+            except FileExistsError:
+                raise  # created by another process meanwhile: never overwritten
+            except OSError as e:
+                raise OSError(e.errno, f"{e.strerror}; nothing was written (a view is written whole)", self.path) from None
+        finally:
+            self._output.close()
+
+    def discard(self) -> None:
+        """Close without writing anything: no .rrd appears (an existing one stays as it was)."""
+        if self._rec is not None:
+            self._rec.disconnect()
+            self._rec = None
+            self._stream.read(flush=False)  # drained, so the SDK does not warn about dropped data
+        self._output.close()
 
     def _times(self, iteration: int, epoch: int, search: int | None = None) -> tuple:
         return (int(iteration), int(epoch)) if search is None else (int(iteration), int(epoch), int(search))
@@ -329,12 +364,13 @@ class RrdWriter:
         rid = self.recording_id or str(
             uuid.uuid5(uuid.NAMESPACE_URL, "gaps-run:" + json.dumps([config_json, run_meta, versions], sort_keys=True)))
         # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
-        # chunking depends only on the frames (and on flush_seconds for the buffered columns).
+        # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False,
                                  batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
-        rec.save(self.path, default_blueprint=self._blueprint(f))
+        self._stream = rec.binary_stream()  # in memory; close() writes the file whole
+        rec.send_blueprint(self._blueprint(f), make_active=False, make_default=True)
         self._rec = rec
         rec.send_recording_name(f"{c['env']} {c['algo']} seed {c['seed']}")
         rec.send_property("run", _values(rr, "gaps.Run",

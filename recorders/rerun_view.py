@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 from urllib.parse import quote
 
-from .mcap_reader import read_recording
+from .mcap_reader import RecordingError, read_recording
 from .rerun_recorder import RecordingExists, RerunRecorder, rerun_path_for
 
 DEFAULT_WEB_PORT = 9090
@@ -46,9 +46,39 @@ def to_rerun(mcap_path: str | os.PathLike, out: str | os.PathLike | None = None,
     try:
         for event in recording.events:
             recorder.record(event)
-    finally:
-        recorder.close()
+    except BaseException:
+        recorder.discard()  # a view is written whole or not at all
+        raise
+    recorder.close()
     return out
+
+
+RRD_FOOTER_MAGIC = b"RRF2FOOT"  # how a complete .rrd of rerun-sdk 0.41 ends (then a 4-byte version)
+
+
+def rrd_is_complete(path: str | os.PathLike) -> bool:
+    """The .rrd ends with Rerun's footer (a file cut by a crash does not)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 12:
+                return False
+            f.seek(-12, os.SEEK_END)
+            return f.read(8) == RRD_FOOTER_MAGIC
+    except OSError:
+        return False
+
+
+def stale_reason(rrd: Path, mcap: Path) -> str:
+    """Why `rrd` does not show the record `mcap` as it is now ("" when it does)."""
+    if not rrd_is_complete(rrd):
+        return "is incomplete (cut short)"
+    try:
+        if mcap.stat().st_mtime_ns > rrd.stat().st_mtime_ns:
+            return "is older than the record"
+    except OSError:
+        pass
+    return ""
 
 
 def rerun_cli() -> str:
@@ -67,19 +97,39 @@ def rerun_cli() -> str:
     raise ViewError("the rerun executable was not found (is rerun-sdk installed?)")
 
 
-def resolve_rrd(run: str | os.PathLike, scratch: str | os.PathLike | None = None) -> Path:
-    """The .rrd to show for RUN: RUN itself (.rrd), RUN.rrd next to RUN.mcap, or a conversion of RUN.mcap into `scratch`."""
+def _record_of(path: Path) -> Path | None:
+    """The MCAP record RUN.mcap that RUN (a .rrd, a .mcap or the stem) refers to, if it exists."""
+    if path.suffix == ".mcap":
+        return path if path.is_file() else None
+    for candidate in (path.with_suffix(".mcap"), path.with_name(path.name + ".mcap")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def resolve_rrd(run: str | os.PathLike, scratch: str | os.PathLike | None = None, notes: list | None = None) -> Path:
+    """The .rrd to show for RUN: RUN itself (.rrd), RUN.rrd next to RUN.mcap, or a conversion of RUN.mcap into `scratch`.
+
+    A .rrd that is incomplete (a crash) or older than its record (a run still going, cut short, or
+    resumed) is not shown: the view is rebuilt from the record instead, and `notes` says why.
+    """
     path = Path(run)
+    mcap = _record_of(path if path.suffix != ".rrd" else path.with_suffix(""))
     candidates = [path] if path.suffix == ".rrd" else [rerun_path_for(path), Path(str(path) + ".rrd")]
     for c in candidates:
         if c.is_file():
-            return c
-    mcap = path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
-    if not mcap.is_file():
-        if path.suffix == ".mcap" and path.is_file():
-            mcap = path
-        else:
-            raise ViewError(f"{run}: no such .rrd or .mcap file")
+            reason = stale_reason(c, mcap) if mcap is not None else ""
+            if not reason:
+                return c
+            if scratch is None:
+                raise ViewError(f"{c} {reason}; rebuild it with `gaps replay to-rerun {mcap} --force`")
+            if notes is not None:
+                notes.append(f"{c} {reason}; showing a view rebuilt from {mcap}")
+            break
+    if mcap is None:
+        if path.suffix == ".rrd" and path.is_file():
+            return path  # a .rrd without a record beside it: shown as it is
+        raise ViewError(f"{run}: no such .rrd or .mcap file")
     if scratch is None:
         raise ViewError(f"{mcap} has no .rrd next to it (make one with `gaps replay to-rerun {mcap}`)")
     return to_rerun(mcap, Path(scratch) / (mcap.stem + ".rrd"), force=True)
@@ -182,7 +232,10 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
     stream = sys.stderr if stream is None else stream
     with tempfile.TemporaryDirectory(prefix="gaps-view-") as scratch:
         try:
-            rrd = resolve_rrd(run, scratch)
+            notes: list[str] = []
+            rrd = resolve_rrd(run, scratch, notes)
+            for note in notes:
+                print(f"gaps view: {note}", file=stream, flush=True)
             if not web:
                 if not has_display():
                     raise ViewError("no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer")
@@ -191,8 +244,11 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
             dp = _port(data_port, DEFAULT_DATA_PORT, "the .rrd file", "--data-port")
             data = data_url(rrd, dp)
             command = web_command(wp, data)
-        except (ViewError, RecordingExists) as e:
+        except (ViewError, RecordingExists, RecordingError) as e:
             print(f"gaps view: error: {e}", file=stream)
+            return 2
+        except OSError as e:  # e.g. no room to rebuild the view in the temporary folder
+            print(f"gaps view: error: {e.filename or run}: {e.strerror or e}", file=stream)
             return 2
         server = serve_rrd(rrd, dp)
         print(f"gaps view: serving {rrd} on 127.0.0.1; open {web_url(wp, data)}  (Ctrl-C stops)", file=stream, flush=True)
