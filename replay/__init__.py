@@ -8,6 +8,7 @@
 See docs/replay.md.
 """
 
+from . import _startup  # noqa: F401 - first: a Ctrl-C during the command's start-up prints no traceback
 from .diff import diff
 from .evaluation import PolicyEvaluation, evaluate
 from .recheck import recheck

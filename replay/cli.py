@@ -25,13 +25,16 @@ from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import best_linear_policy, expected_return
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
-from recorders.mcap_recorder import RECORD_BATCHES, McapRecorder, RecordingExists, default_recording_path
+from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorder, RecordingExists,
+                                     RecordingWriteError, default_recording_path)
+from recorders.output import check_name
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.mcap_reader import RecordingError
 from recorders.rerun_view import to_rerun, view
 
+from ._startup import is_gaps_command
 from .calibrate import NULLS
-from .commands import run_command
+from .commands import WRITE_FAILED, run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import report
@@ -47,6 +50,13 @@ samples, Lemma 3.1) point in significantly opposite directions, and repeats.
 """
 
 
+
+
+EXIT_CODES = """\
+exit status: 0 done; 1 training diverged; 2 refused (a bad flag, value or path: nothing written);
+74 the record could not be written (full disk, I/O error: the file is kept and reads up to its
+last complete iteration); 128+N stopped by signal N after finishing the iteration and the files
+(130 Ctrl-C, 143 SIGTERM, 129 SIGHUP)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -158,13 +168,19 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train with GAPS or GPOMDP; progress on stderr, a summary at the end. "
         "Environment presets (horizon, gamma, step size, iterations) follow the paper's "
         "appendix C; every flag left at 'the preset' is filled from it.",
+        epilog=EXIT_CODES,
     )
     _add_config_flags(train_p)
     rec = train_p.add_argument_group("recording")
     rec.add_argument("--out", metavar="PATH", help="write the record to PATH.mcap (default: "
                      "recordings/<env>-<algo>-seed<seed>-<UTC time>.mcap under the current directory)")
-    rec.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    rec.add_argument("--force", action="store_true", help="replace an existing recording (never one that another "
+                     "process is writing; the old file stays until the new run has started)")
     _add_record_format_flags(rec)
+    rec.add_argument("--fsync", choices=FSYNC_POLICIES, default="close",
+                     help="when the record is forced to disk: at close (also after Ctrl-C or SIGTERM), or also "
+                     "after every iteration; a crash never loses a completed iteration either way, a power "
+                     "failure may lose what was written since the last fsync (default: close)")
     rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
     rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
                      "(see docs/rerun.md); the MCAP record is written either way")
@@ -176,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the same run never interrupted; it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
         "held) unless --out is given. See docs/resume.md.",
     )
+    resume.epilog = EXIT_CODES
     resume.add_argument("run", metavar="RUN.mcap")
     resume.add_argument("--iterations", type=int, metavar="N", help="run to N iterations in all (default: the "
                         "record's setting); more than recorded extends a finished run")
@@ -314,26 +331,62 @@ def _add_replay_parser(sub) -> None:
 
 
 class StopRequest:
-    """Ctrl-C during training: the first one stops after the current iteration is recorded,
-    a second one stops at once. Placed last in the recorder chain, it raises KeyboardInterrupt
-    only once every recorder has the completed iteration, so the record ends cleanly."""
+    """Ctrl-C, SIGTERM and SIGHUP during `gaps train` (batch schedulers and Ray stop work with SIGTERM).
+
+    While training, the first signal stops after the current iteration is recorded and the files
+    are complete; a second one stops at once, but never inside a recorder call (`guard`): it takes
+    effect when that call returns, so no file is left half-written. While the files are closed
+    (`closing`) signals are only counted, and afterwards (`finishing`) one stops the final
+    evaluation. Placed last in the recorder chain, it raises KeyboardInterrupt only once every
+    recorder has the completed iteration. The exit code is 128 + the first signal's number.
+    """
+
+    SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
 
     def __init__(self) -> None:
+        self.signum: int | None = None  # the first signal received
         self.requested = False
-        self._previous = None
+        self.phase = "training"  # training -> closing -> finishing
+        self._stop_now_raised = False
+        self._critical = 0
+        self._pending = False
+        self._previous: dict = {}
 
     def __enter__(self) -> "StopRequest":
-        self._previous = signal.signal(signal.SIGINT, self._handle)
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handle)
         return self
 
     def __exit__(self, *exc) -> None:
-        signal.signal(signal.SIGINT, self._previous)
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
+        if self.signum is None:
+            self.signum = signum
+        if self.phase == "closing":
+            return
+        if self.phase == "finishing":
             raise KeyboardInterrupt
-        self.requested = True
-        print("\ngaps train: stopping after this iteration (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+        if not self.requested:
+            self.requested = True
+            name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+            print(f"\ngaps train: {name}: stopping after this iteration ({name} again to stop now)",
+                  file=sys.stderr, flush=True)
+        elif not self._stop_now_raised:
+            self._stop_now_raised = True  # once: later signals cannot make it stop sooner
+            if self._critical:
+                self._pending = True
+            else:
+                raise KeyboardInterrupt
+
+    def guard(self, recorder) -> "_Guarded":
+        """`recorder`, whose calls a "stop now" cannot interrupt (it takes effect when they return)."""
+        return _Guarded(recorder, self)
 
     def record(self, event) -> None:
         if self.requested and isinstance(event, IterationDone):
@@ -341,6 +394,28 @@ class StopRequest:
 
     def close(self) -> None:
         pass
+
+
+class _Guarded:
+    def __init__(self, recorder, stop: StopRequest) -> None:
+        self.recorder, self.stop = recorder, stop
+
+    def _call(self, method, *args) -> None:
+        stop = self.stop
+        stop._critical += 1
+        try:
+            method(*args)
+        finally:
+            stop._critical -= 1
+        if stop._pending and not stop._critical:
+            stop._pending = False
+            raise KeyboardInterrupt
+
+    def record(self, event) -> None:
+        self._call(self.recorder.record, event)
+
+    def close(self) -> None:
+        self._call(self.recorder.close)
 
 
 class ProgressPrinter:
@@ -448,13 +523,18 @@ def _resume(args: argparse.Namespace) -> int:
         print(f"  note: {note}", file=sys.stderr)
     printer = ProgressPrinter(quiet=args.quiet, total=c.iterations, first=res.kept_iterations)
     try:
-        code = _run_training("gaps resume", c, Tee(res.recorder, printer), printer, res.path, None, start=res.state,
+        code = _run_training("gaps resume", c, [res.recorder], printer, res.path, None, start=res.state,
                              completed=res.kept_iterations)
     finally:
         res.release()
-    if not args.no_rerun:
-        rrd = to_rerun(res.path, force=True)
-        print(f"  rerun view (rebuilt from the record): {rrd}")
+    if not args.no_rerun and code != WRITE_FAILED:
+        try:
+            rrd = to_rerun(res.path, force=True)
+        except (OSError, RecordingError) as e:
+            print(f"gaps resume: warning: the view was not rebuilt ({getattr(e, 'strerror', None) or e}); "
+                  f"rebuild it with gaps replay to-rerun {res.path} --force", file=sys.stderr)
+        else:
+            print(f"  rerun view (rebuilt from the record): {rrd}")
     return code
 
 
@@ -534,13 +614,46 @@ def _envs() -> int:
     return 0
 
 
+class UsageError(ValueError):
+    """A bad command-line value; the message is one line."""
+
+
 def _recording_path(args, config) -> Path:
     if args.out is None:
         path = default_recording_path(config)
         path.parent.mkdir(parents=True, exist_ok=True)
         return path
-    path = Path(args.out)
-    return path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
+    out = args.out
+    if out.strip() == "" or out.endswith(("/", os.sep)) or Path(out).name in ("", ".", ".."):
+        raise UsageError(f"--out {out!r} is not a file name (give a path such as runs/lqr1d-seed0)")
+    path = Path(out)
+    path = path if path.suffix == ".mcap" else path.with_name(path.name + ".mcap")
+    if not path.parent.is_dir():
+        raise UsageError(f"directory {path.parent} does not exist")
+    for target in (path, rerun_path_for(path)):
+        try:
+            check_name(target)
+            path_max = os.pathconf(target.parent, "PC_PATH_MAX")
+        except OSError:
+            raise UsageError(f"--out: the file name {target.name[:40]}... is too long for this file system "
+                             f"({len(os.fsencode(target.name))} bytes)") from None
+        if len(os.fsencode(os.path.abspath(target))) >= path_max:
+            raise UsageError(f"--out: the path is too long for this file system (limit {path_max} bytes)")
+    return path
+
+
+def _close_all(sinks: list) -> tuple[list[str], list[str]]:
+    """Close every sink: the one-line problems of the record, and those of the view (which
+    `gaps replay to-rerun` can rebuild from the record, so they do not fail the run)."""
+    record, view = [], []
+    for sink in sinks:
+        try:
+            sink.close()
+        except OSError as e:
+            text = str(e) if isinstance(e, (RecordingWriteError, FileExistsError)) else \
+                f"cannot write {e.filename or sink.path}: {e.strerror or e}"
+            (record if isinstance(sink, McapRecorder) else view).append(text)
+    return record, view
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -548,16 +661,13 @@ def _train(args: argparse.Namespace) -> int:
     try:
         config = Config(**values)
         resolved = config.resolved()
-    except ConfigError as e:
+        path = None if args.no_record else _recording_path(args, resolved)
+    except (ConfigError, UsageError) as e:
         print(f"gaps train: error: {e} (see gaps train --help)", file=sys.stderr)
         return 2
     printer = ProgressPrinter(quiet=args.quiet)
-    recorder, path, rrd_path = printer, None, None
-    if not args.no_record:
-        path = _recording_path(args, resolved)
-        if not path.parent.is_dir():
-            print(f"gaps train: error: directory {path.parent} does not exist", file=sys.stderr)
-            return 2
+    sinks, rrd_path = [], None
+    if path is not None:
         command_line = ["gaps", *sys.argv[1:]]
         targets = [path] if args.no_rerun else [path, rerun_path_for(path)]
         for target in targets:  # check everything before anything is created or truncated
@@ -567,95 +677,115 @@ def _train(args: argparse.Namespace) -> int:
             if target.exists() and not args.force:
                 print(f"gaps train: error: {target} exists; refusing to overwrite it (use --force)", file=sys.stderr)
                 return 2
-        sinks = []
         try:
             sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
-                                      record_batches=args.record_batches,
-                                      compression=args.compression, command_line=command_line))
+                                      record_batches=args.record_batches, compression=args.compression,
+                                      command_line=command_line, fsync=args.fsync))
             if not args.no_rerun:
                 rrd_path = rerun_path_for(path)
                 # background: the .rrd is written by a child process, on the other core
                 sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line, background=True))
-        except (RecordingExists, OSError) as e:
+        except OSError as e:  # exists, busy, not permitted ...: nothing was created (existing files untouched)
             for sink in sinks:
-                sink.close()
-                sink.path.unlink(missing_ok=True)  # created just now by this run: nothing lost
-            message = str(e) if isinstance(e, RecordingExists) else f"cannot write {e.filename or path}: {e.strerror}"
+                sink.discard()
+            message = str(e) if isinstance(e, (RecordingExists, RecordingWriteError)) else \
+                f"cannot write {e.filename or path}: {e.strerror}"
             print(f"gaps train: error: {message}", file=sys.stderr)
             return 2
-        recorder = Tee(*sinks, printer)
         also = f" (view: {rrd_path})" if rrd_path else ""
         print(f"gaps train: recording to {path}{also}", file=sys.stderr)
-    return _run_training("gaps train", config, recorder, printer, path, rrd_path)
+    return _run_training("gaps train", config, sinks, printer, path, rrd_path)
 
 
-def _run_training(command: str, config: Config, recorder, printer: ProgressPrinter, path: Path | None,
+def _run_training(command: str, config: Config, sinks: list, printer: ProgressPrinter, path: Path | None,
                   rrd_path: Path | None, start: TrainState | None = None, completed: int = 0) -> int:
-    """Train (or continue from `start`) into `recorder`; Ctrl-C stops after the iteration."""
+    """Train (or continue from `start`) into `sinks` and `printer`; a signal stops after the iteration
+    (`StopRequest`). The files are closed before anything is printed about them, and what is printed
+    comes from them: the iterations a record holds are those its recorder wrote."""
     t0 = time.monotonic()
+    mcap = next((s for s in sinks if isinstance(s, McapRecorder)), None)
     stop = StopRequest()
-    try:
-        with stop:
-            result = train(config, Tee(recorder, stop), start=start)
-    except TrainingDiverged as e:
-        print(f"{command}: diverged: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        it = printer.last_iteration.iteration + 1 if printer.last_iteration else completed
-        saved = f"; the recording is complete up to there: {path}" if path else ""
-        print(f"\n{command}: interrupted after {it} complete iterations{saved}", file=sys.stderr)
-        return 130
-    finally:
-        recorder.close()
-    print(_summary(result, time.monotonic() - t0))
+    result, interrupted, diverged, write_error = None, False, None, None
+    with stop:
+        try:
+            result = train(config, stop.guard(Tee(*sinks, printer, stop)), start=start)
+        except TrainingDiverged as e:
+            diverged = str(e)
+        except RecordingWriteError as e:
+            write_error = str(e)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            stop.phase = "closing"  # signals now only wait: the files are being completed
+            record_problems, view_problems = _close_all(sinks)
+            view_problems += [s.error for s in sinks if isinstance(s, RerunRecorder) and s.error]  # (a child's)
+            stop.phase = "finishing"
+        write_error = write_error or (record_problems[0] if record_problems else None)
+        if write_error:  # one line: the record's problem, and the view's if it has one too
+            print(f"{command}: error: {'; '.join([write_error, *view_problems])}", file=sys.stderr)
+            return WRITE_FAILED
+        for problem in view_problems:
+            print(f"{command}: warning: {problem} (the record is complete; rebuild the view with "
+                  f"gaps replay to-rerun {path} --force)", file=sys.stderr)
+            rrd_path = None
+        if diverged:
+            print(f"{command}: diverged: {diverged}", file=sys.stderr)
+            return 1
+        if interrupted:
+            if mcap is not None:
+                it = mcap.iterations_written
+            else:
+                it = printer.last_iteration.iteration + 1 if printer.last_iteration else completed
+            saved = f"; the recording is complete up to there: {path}" if path else ""
+            print(f"\n{command}: interrupted after {it} complete iterations{saved}", file=sys.stderr)
+            return stop.exit_code
+        try:
+            print(_summary(result, time.monotonic() - t0))
+        except KeyboardInterrupt:
+            return stop.exit_code
     if path is not None:
         print(f"  recording: {path} ({path.stat().st_size / 1e6:.2f} MB)")
-    rerun_error = next((s.error for s in getattr(recorder, "recorders", ()) if isinstance(s, RerunRecorder)), "")
-    if rerun_error:
-        print(f"  rerun view: not complete ({rerun_error}); rebuild it with: gaps replay to-rerun {path}")
-    elif rrd_path is not None:
+    if rrd_path is not None:
         print(f"  rerun view: {rrd_path} ({rrd_path.stat().st_size / 1e6:.2f} MB); open it with: gaps view {rrd_path}")
     return 0
 
 
+COMMANDS = {"train": _train, "resume": _resume, "sweep": _sweep, "report": _report, "reproduce": _reproduce,
+            "envs": lambda args: _envs(),
+            "view": lambda args: view(args.run, web=args.web, web_port=args.port, data_port=args.data_port),
+            "replay": run_command}
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args, unknown = parser.parse_known_args(argv)
-    if unknown:  # reported by the subcommand's parser, so the hint names `gaps train --help` (or the like)
-        sub = next((a for a in parser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction)), None)
-        chooser = sub.choices.get(args.command) if sub is not None and args.command else parser
-        if args.command == "replay" and getattr(args, "replay_command", None):
-            replay_sub = next(a for a in chooser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction))
-            chooser = replay_sub.choices[args.replay_command]
-        chooser.error(f"unrecognized arguments: {' '.join(unknown)}")
-    if args.command is None:
-        parser.print_help()
-        return 2
-    np.seterr(all="ignore")  # non-finite values are detected and reported by train()
+    name = "gaps"
     try:
-        if args.command == "train":
-            return _train(args)
-        if args.command == "resume":
-            return _resume(args)
-        if args.command == "sweep":
-            return _sweep(args)
-        if args.command == "report":
-            return _report(args)
-        if args.command == "reproduce":
-            return _reproduce(args)
-        if args.command == "envs":
-            return _envs()
-        if args.command == "view":
-            return view(args.run, web=args.web, web_port=args.port, data_port=args.data_port)
-        if args.command == "replay":
-            return run_command(args)
-    except BrokenPipeError:  # e.g. `gaps replay policy ... | head`: stop quietly
+        parser = build_parser()
+        args, unknown = parser.parse_known_args(argv)
+        if unknown:  # reported by the subcommand's parser, so the hint names `gaps train --help` (or the like)
+            sub = next((a for a in parser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction)),
+                       None)
+            chooser = sub.choices.get(args.command) if sub is not None and args.command else parser
+            if args.command == "replay" and getattr(args, "replay_command", None):
+                replay_sub = next(a for a in chooser._subparsers._group_actions
+                                  if isinstance(a, argparse._SubParsersAction))
+                chooser = replay_sub.choices[args.replay_command]
+            chooser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        if args.command is None:
+            parser.print_help()
+            return 2
+        name = f"gaps {args.command}"
+        np.seterr(all="ignore")  # non-finite values are detected and reported by train()
+        code = COMMANDS[args.command](args)
+        sys.stdout.flush()  # here, so that a closed pipe is seen (and handled) now rather than at exit
+    except BrokenPipeError:  # e.g. `gaps replay info RUN --json | head`: stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        code = 128 + signal.SIGPIPE
     except KeyboardInterrupt:  # outside training (start-up, replay): nothing to finish
-        print(f"\ngaps {args.command}: interrupted", file=sys.stderr)
-        return 130
-    return 2  # unreachable: argparse rejects unknown commands
+        print(f"\n{name}: interrupted", file=sys.stderr)
+        code = 130
+    if is_gaps_command():  # done, the files complete: a late Ctrl-C must not interrupt the interpreter's exit
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

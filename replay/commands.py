@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import sys
@@ -311,6 +312,9 @@ def cmd_diff(args) -> int:
         print(f"different: first at {where}, topic {result.topic}: {result.detail}")
         for key, (x, y) in (result.config_differences or {}).items():
             print(f"  setting {key}: {x!r} vs {y!r}")
+    if not args.json:
+        for key, (x, y) in (result.neutral_differences or {}).items():
+            print(f"  setting {key}: {x!r} vs {y!r} (cannot change results: not a difference)")
     return 0 if result.identical else 1
 
 
@@ -333,14 +337,22 @@ COMMANDS = {
 }
 
 
+WRITE_FAILED = 74  # EX_IOERR of sysexits.h: an output could not be written (full disk, I/O error)
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.ETIMEDOUT}
+
+
 def run_command(args) -> int:
-    """Run a replay subcommand; readable one-line errors with exit code 2."""
+    """Run a replay subcommand; readable one-line errors with exit code 2 (74: an output could not be written)."""
     try:
         return COMMANDS[args.replay_command](args)
+    except BrokenPipeError:
+        raise  # the reader of our output went away: replay.cli exits quietly
     except (RecordingError, FileExistsError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except OSError as e:
-        print(f"gaps replay: error: {e.filename or ''}: {e.strerror}", file=sys.stderr)
+        print(f"gaps replay: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        if e.errno in _WRITE_ERRNOS:
+            return WRITE_FAILED
     except (IndexError, ValueError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     return 2
