@@ -108,7 +108,7 @@ def _decompress(chunk: Chunk, where: str) -> bytes:
     except (zstandard.ZstdError, RuntimeError, ValueError, MemoryError) as e:  # RuntimeError: lz4's decoder
         if isinstance(e, FormatError):
             raise
-        raise FormatError(f"{where}: chunk cannot be decompressed ({type(e).__name__})") from None
+        raise FormatError(f"{where}: damaged (it cannot be decompressed: {type(e).__name__})") from None
     if len(data) != size:
         got = "more" if len(data) > size else str(len(data))
         raise FormatError(f"{where}: chunk inflates to {got} bytes but declares {size}")

@@ -691,7 +691,7 @@ def _train(args: argparse.Namespace) -> int:
             message = str(e) if isinstance(e, (RecordingExists, RecordingWriteError)) else \
                 f"cannot write {e.filename or path}: {e.strerror}"
             print(f"gaps train: error: {message}", file=sys.stderr)
-            return 2
+            return WRITE_FAILED if isinstance(e, RecordingWriteError) else 2  # a full disk is not a bad flag
         also = f" (view: {rrd_path})" if rrd_path else ""
         print(f"gaps train: recording to {path}{also}", file=sys.stderr)
     return _run_training("gaps train", config, sinks, printer, path, rrd_path)

@@ -205,7 +205,9 @@ def test_crc_corruption_names_where(tmp_path, recorded):
     data[len(data) // 3] ^= 0x55
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises(RecordingError, match=r"CRC check failed (in the chunk at offset \d+|after \d+ complete iterations|in the summary)"):
+    # a flipped byte in a compressed chunk fails the CRC, or decompression itself (named as damage, with its offset)
+    with pytest.raises(RecordingError, match=r"CRC check failed (in the chunk at offset \d+|after \d+ complete iterations|in "
+                                             r"the summary)|chunk at offset \d+: damaged"):
         run = open_run(bad)  # the damaged chunk may be one open() does not read...
         recheck(run)  # ...but re-checking reads every iteration
         for k in range(run.n_iterations):
