@@ -53,3 +53,25 @@ def test_current_code_reproduces_the_sample():
     assert len(live.events) == len(rec.events)
     for i, (a, b) in enumerate(zip(live.events, rec.events)):
         assert_same(a, b, f"event {i} ({type(a).__name__})")
+
+
+def test_current_code_reproduces_the_sample_byte_for_byte(tmp_path):
+    """Every message on every topic but the wall clock: the same bytes and log/publish times."""
+    from mcap.reader import make_reader
+
+    from recorders.mcap_recorder import McapRecorder
+    from recorders.schema import WALL_CLOCK_TOPIC
+
+    def messages(path):
+        with open(path, "rb") as f:
+            out: dict[str, list] = {}
+            for _, channel, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
+                if channel.topic != WALL_CLOCK_TOPIC:
+                    out.setdefault(channel.topic, []).append((m.log_time, m.publish_time, m.data))
+            return out
+
+    config = read_recording(SAMPLE).of(RunStarted)[0].config
+    recorder = McapRecorder(tmp_path / "again.mcap", command_line=["test"])
+    train(config, recorder)
+    recorder.close()
+    assert messages(tmp_path / "again.mcap") == messages(SAMPLE)
