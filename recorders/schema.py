@@ -185,7 +185,8 @@ def encode_array(a: np.ndarray, dtype: str | None = None) -> "CLASSES['Array']":
 def set_array(field, a: np.ndarray, dtype: str | None = None) -> None:
     """Fill the Array field `field` of a message (e.g. `msg.states`) as encode_array would, in place
     (the same bytes, without copying a finished Array message into its parent)."""
-    a = _recordable(a, dtype)
+    if type(a) is not np.ndarray or (dtype is not None and a.dtype.str != dtype) or a.dtype.str not in ALLOWED_DTYPES:
+        a = _recordable(a, dtype)  # (the common case, a recordable array as it is, skips this)
     field.dtype = a.dtype.str
     field.shape.extend(a.shape)
     field.data = a.tobytes()

@@ -271,3 +271,25 @@ def test_iterations_written_counts_only_what_is_on_disk(tmp_path):
             assert rec.iterations_written in (e.iteration, e.iteration + 1)
     rec.close()
     assert rec.iterations_written == 6
+
+
+def test_publish_without_hard_links_still_never_overwrites(tmp_path, monkeypatch):
+    import recorders.output as output
+
+    def no_links(src, dst):
+        raise OSError(errno.EPERM, "hard links not supported here")
+
+    monkeypatch.setattr(output.os, "link", no_links)
+    path = tmp_path / "f"
+    out = OutputFile.create(path)
+    out.write(b"new")
+    out.publish()  # falls back to check-then-rename
+    out.close()
+    assert path.read_bytes() == b"new" and leftovers(tmp_path) == []
+    late = OutputFile.create(tmp_path / "g")
+    late.write(b"mine")
+    (tmp_path / "g").write_bytes(b"theirs")  # created by someone else meanwhile
+    with pytest.raises(OutputExists, match="exists"):
+        late.publish()
+    late.close()
+    assert (tmp_path / "g").read_bytes() == b"theirs" and leftovers(tmp_path) == []
