@@ -71,7 +71,7 @@ class ChunkWriter:
         self._items: list = []  # the chunk being built: bytes (schema, channel records) or (channel, time, data)
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes: list[tuple] = []  # (start, end, offset, length, index offsets, index length, sizes)
         self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = defaultdict(int)
         self._stats = {"messages": 0, "start": 0, "end": 0}
@@ -239,13 +239,10 @@ class ChunkWriter:
             records.append(record)
             at += len(record)
         self._write_data(records)
-        # On disk: only now does the summary count it.
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=start, message_end_time=end, chunk_start_offset=chunk_start,
-            chunk_length=len(head) + len(data), message_index_offsets=index_offsets,
-            message_index_length=at - chunk_start - len(head) - len(data), compression=self.compression,
-            compressed_size=len(data), uncompressed_size=len(body),
-        ))
+        # On disk: only now does the summary count it. (Kept as a tuple of ints until the summary is
+        # written: a few hundred bytes per iteration that the garbage collector need not track.)
+        self._chunk_indexes.append((start, end, chunk_start, len(head) + len(data), tuple(index_offsets.items()),
+                                    at - chunk_start - len(head) - len(data), len(data), len(body)))
         stats = self._stats
         stats["start"] = start if stats["messages"] == 0 else min(stats["start"], start)
         stats["end"] = max(stats["end"], end)
@@ -267,7 +264,11 @@ class ChunkWriter:
                 channel_count=len(self._channels), attachment_count=0, metadata_count=len(self._metadata_indexes),
                 chunk_count=len(self._chunk_indexes), message_start_time=self._stats["start"],
                 message_end_time=self._stats["end"], channel_message_counts=dict(self._counts)))),
-            (Opcode.CHUNK_INDEX, b"".join(_record(i) for i in self._chunk_indexes)),
+            (Opcode.CHUNK_INDEX, b"".join(_record(ChunkIndex(
+                message_start_time=start, message_end_time=end, chunk_start_offset=offset, chunk_length=length,
+                message_index_offsets=dict(offsets), message_index_length=index_length,
+                compression=self.compression, compressed_size=compressed, uncompressed_size=uncompressed))
+                for start, end, offset, length, offsets, index_length, compressed, uncompressed in self._chunk_indexes)),
             (Opcode.ATTACHMENT_INDEX, b""),
             (Opcode.METADATA_INDEX, b"".join(_record(i) for i in self._metadata_indexes)),
         ]
