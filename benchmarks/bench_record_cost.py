@@ -2,7 +2,7 @@
 of a MuJoCo iteration.
 
     .venv/bin/python benchmarks/bench_record_cost.py [--repeats 5] [--iterations 1000]
-        [--mujoco swimmer] [--mujoco-iterations 3] [--cli] [--profile]
+        [--mujoco swimmer] [--mujoco-iterations 3] [--cli] [--profile] [--instructions 200]
 
 Side by side in this one process, runs interleaved round by round (no recording, MCAP with the
 writer thread, MCAP written inline), so that the machine's load hits every variant alike:
@@ -11,7 +11,9 @@ the whole process: the writer thread included). Ratios are medians over rounds o
 ratio to the run without recording. Targets: MCAP only <= x1.10 of no recording (x1.27 before
 the chunk writer), recording <= 3% of a MuJoCo iteration. --cli adds the whole command
 (`gaps train --no-rerun` vs `--no-record`, start-up and final evaluation included; child CPU
-from wait4). --profile prints where the recording's time goes (cProfile, inline writer).
+from wait4). --profile prints where the recording's time goes (cProfile, inline writer);
+--instructions N counts instructions per iteration under valgrind, a figure the load cannot
+change (minutes).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import argparse
 import cProfile
 import os
 import pstats
+import shutil
 import statistics
 import subprocess
 import sys
@@ -177,6 +180,36 @@ def cli_ratio(iterations: int, repeats: int, folder: str) -> None:
         print(line)
 
 
+INSTRUCTIONS_SCRIPT = """
+import os, sys, tempfile
+from gaps import Config, train
+from recorders.mcap_recorder import McapRecorder
+n, kind = int(sys.argv[1]), sys.argv[2]
+rec = McapRecorder(os.path.join(tempfile.mkdtemp(), "v.mcap"), command_line=["bench"]) if kind == "mcap" else None
+train(Config(env="lqr1d", algo="gaps", iterations=n, seed=0), rec)
+if rec is not None:
+    rec.close()
+"""
+
+
+def instructions(iterations: int) -> None:
+    """Instructions per iteration under valgrind (callgrind): a figure the machine's load cannot change."""
+    if shutil.which("valgrind") is None:
+        print("instructions: valgrind is not installed; skipped")
+        return
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OPENBLAS_NUM_THREADS": "1"}  # no BLAS threads spinning
+
+    def count(n: int, kind: str) -> int:
+        done = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable, "-c",
+                               INSTRUCTIONS_SCRIPT, str(n), kind], capture_output=True, text=True, env=env, check=True)
+        return int(done.stderr.split("Collected :")[1].split()[0])
+
+    per = {kind: (count(iterations + 1, kind) - count(1, kind)) / iterations for kind in ("none", "mcap")}
+    print(f"instructions per lqr1d iteration ((n+1 it - 1 it)/n, n={iterations}, callgrind): "
+          f"{per['none'] / 1e6:.2f} M training, {per['mcap'] / 1e6:.2f} M with the MCAP record: "
+          f"x{per['mcap'] / per['none']:.3f}")
+
+
 def profile(iterations: int, folder: str) -> None:
     config = Config(env="lqr1d", algo="gaps", iterations=iterations, seed=0)
     recorder = Timed(McapRecorder(os.path.join(folder, "profile.mcap"), command_line=["bench"], background=False))
@@ -199,6 +232,8 @@ def main() -> None:
     parser.add_argument("--mujoco-iterations", type=int, default=3)
     parser.add_argument("--cli", action="store_true", help="also measure the whole command line")
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--instructions", type=int, default=0, metavar="N",
+                        help="also count instructions per iteration over N iterations under valgrind (minutes)")
     args = parser.parse_args()
     print(f"threads: {threading.active_count()}, cores: {os.cpu_count()}")
     with tempfile.TemporaryDirectory() as folder:
@@ -209,6 +244,8 @@ def main() -> None:
             cli_ratio(args.iterations, args.repeats, folder)
         if args.profile:
             profile(args.iterations, folder)
+        if args.instructions:
+            instructions(args.instructions)
 
 
 if __name__ == "__main__":
