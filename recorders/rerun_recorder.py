@@ -304,6 +304,11 @@ class RerunRecorder:
         self._frames.record(event)
         if isinstance(event, IterationDone):
             self.iterations_written += 1
+            if self._child is not None and not self.error:
+                try:  # the iteration reaches the writer now: if training dies, the view lacks at most it
+                    self._child.stdin.flush()
+                except OSError:
+                    self.error = f"the Rerun writer for {self.path} exited early: {self._child_error()}"
         elif isinstance(event, RunFinished):  # the run is over: the .rrd is complete (footer) when train() returns
             self.close()
 

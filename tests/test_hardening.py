@@ -491,7 +491,12 @@ def test_run_finished_describes_the_file_and_half_iterations_are_dropped(tmp_pat
 
 # -- 11. the .rrd after a crash ------------------------------------------------------------------
 
-def test_after_kill_9_the_view_is_rebuilt_from_the_record(tmp_path):
+def test_after_kill_9_the_view_is_complete_or_rebuilt(tmp_path):
+    """kill -9 of `gaps train`: its view writer (a child process) sees its input end and finishes the
+    .rrd from what it got, which lags the record by at most one iteration; without it (no .rrd at
+    all, e.g. the whole process group killed), `gaps view` rebuilds the view from the record."""
+    import rerun.chunk as rc
+
     out = tmp_path / "k"
     proc = start(*LONG_RUN, "--out", str(out))
     try:
@@ -499,7 +504,14 @@ def test_after_kill_9_the_view_is_rebuilt_from_the_record(tmp_path):
     finally:
         proc.kill()
         proc.wait(timeout=30)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap"]  # no .rrd, no temporary file
+    rrd, deadline = tmp_path / "k.rrd", time.monotonic() + 60
+    while not (rrd.exists() and not list(tmp_path.glob(".*.tmp"))) and time.monotonic() < deadline:
+        time.sleep(0.1)  # the writer finishes on its own
+    n = len(read_recording(tmp_path / "k.mcap").iterations)
+    assert rrd_is_complete(rrd) and sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap", "k.rrd"]
+    rows = rc.RrdReader(rrd).store().stream().collect().reader("iteration", contents="/metrics/J").to_arrow_table()
+    assert n - 1 <= rows.num_rows <= n
+    rrd.unlink()
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     rebuilt = resolve_rrd(tmp_path / "k.mcap", scratch)
