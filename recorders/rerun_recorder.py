@@ -364,8 +364,11 @@ def _spawn_writer() -> _Child:
     root = str(Path(__file__).resolve().parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
            "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # the writer's arrays are small
+    # Its own session: a signal to the trainer's process group (Ctrl-C, a scheduler's SIGTERM) is the
+    # trainer's to handle, even while the writer is still importing; the writer ends with its input.
     process = subprocess.Popen([sys.executable, "-m", "recorders.rerun_rrd"], stdin=subprocess.PIPE,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, bufsize=1 << 16)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, bufsize=1 << 16,
+                               start_new_session=True)
     try:  # a 1 MiB pipe (Linux): the trainer writes on while the writer is busy for a moment
         import fcntl  # noqa: PLC0415 - POSIX only
 

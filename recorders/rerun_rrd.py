@@ -891,10 +891,13 @@ def main() -> int:
     """`python -m recorders.rerun_rrd`: frames on stdin -> the .rrd named by the first ("open") frame.
 
     A thread drains the pipe from the start (before the SDK is imported), so the training process
-    never blocks on it. Ctrl-C goes to the whole process group: the writer ignores it and finishes
-    when its input ends (the trainer closes it, or dies), so the file always gets its footer.
+    never blocks on it. Ctrl-C, SIGTERM and SIGHUP may go to the whole process group: the writer
+    ignores them and finishes when its input ends (the trainer closes it, or dies), so the file is
+    always written whole.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # sent to the whole group (a terminal, a batch scheduler) they
+        if hasattr(signal, name):  # are the trainer's to handle; this writer finishes when its input ends
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     try:  # a background job: on a busy machine the trainer gets the CPU first, the writer catches up at the end
         os.nice(10)
     except (AttributeError, OSError):

@@ -388,11 +388,13 @@ def test_two_forced_writers_at_once_one_is_refused(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_sigterm_and_sighup_finish_the_iteration_and_the_files(tmp_path, sig):
+    """Sent to the whole process group, as batch schedulers and terminals do (the view writer too)."""
     out = tmp_path / "s"
-    proc = start(*LONG_RUN, "--out", str(out))
+    proc = subprocess.Popen([*GAPS, *LONG_RUN, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=ENV, start_new_session=True)
     try:
         wait_for_iterations(tmp_path / "s.mcap", 5)
-        proc.send_signal(sig)
+        os.killpg(proc.pid, sig)
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
