@@ -330,6 +330,14 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("b", metavar="B.mcap")
 
 
+class StopNow(KeyboardInterrupt):
+    """Raised by `StopRequest` to stop training now. A subclass, so that code catching Ctrl-C
+    (gaps.train records the run as interrupted) handles it alike; and not KeyboardInterrupt
+    itself, because CPython makes the process exit by SIGINT at the end whenever a
+    KeyboardInterrupt crossed certain C frames (e.g. an import running when the signal came),
+    even after the CLI handled it and returned its exit code."""
+
+
 class StopRequest:
     """Ctrl-C, SIGTERM and SIGHUP during `gaps train` (batch schedulers and Ray stop work with SIGTERM).
 
@@ -371,7 +379,7 @@ class StopRequest:
         if self.phase == "closing":
             return
         if self.phase == "finishing":
-            raise KeyboardInterrupt
+            raise StopNow
         if not self.requested:
             self.requested = True
             name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
@@ -382,7 +390,7 @@ class StopRequest:
             if self._critical:
                 self._pending = True
             else:
-                raise KeyboardInterrupt
+                raise StopNow
 
     def guard(self, recorder) -> "_Guarded":
         """`recorder`, whose calls a "stop now" cannot interrupt (it takes effect when they return)."""
@@ -390,7 +398,7 @@ class StopRequest:
 
     def record(self, event) -> None:
         if self.requested and isinstance(event, IterationDone):
-            raise KeyboardInterrupt
+            raise StopNow
 
     def close(self) -> None:
         pass
@@ -409,7 +417,7 @@ class _Guarded:
             stop._critical -= 1
         if stop._pending and not stop._critical:
             stop._pending = False
-            raise KeyboardInterrupt
+            raise StopNow
 
     def record(self, event) -> None:
         self._call(self.recorder.record, event)
