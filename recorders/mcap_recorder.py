@@ -318,17 +318,17 @@ class McapRecorder:
 
     @classmethod
     def continuing(cls, path: str | os.PathLike, *, seed: int, record_dtype: str = "float64",
-                   compression: str = "zstd", record_batches: str = "all", force: bool = False) -> "McapRecorder":
-        """A recorder for a record that continues another one (`replay.resume`), at `path` at once.
+                   compression: str = "zstd", record_batches: str = "all", output: OutputFile) -> "McapRecorder":
+        """A recorder for a record that continues another one (`replay.resume`), into `output`
+        (the owner publishes it, once the copy holds every iteration of the original).
 
         The caller copies the original's messages with `copy_message` / `end_chunk`, writes the
         metadata with `write_run_metadata`, then feeds the continued run's events to `record`
         as usual (RunStarted excluded: it is among the copied messages).
         """
-        recorder = cls(path, force=force, record_dtype=record_dtype, compression=compression,
-                       record_batches=record_batches, publish=False)
+        recorder = cls(path, record_dtype=record_dtype, compression=compression, record_batches=record_batches,
+                       output=output, publish=False)
         recorder._seed = seed
-        recorder.output.publish()
         return recorder
 
     def write_run_metadata(self, run: dict[str, str]) -> None:

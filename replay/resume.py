@@ -31,7 +31,6 @@ resume killed at any moment leaves either the original or a longer record in pla
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
@@ -54,6 +53,7 @@ from gaps.train import TrainState, initial_state, new_convergence_test, new_opti
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, iter_records, open_indexed, open_mcap
 from recorders.mcap_recorder import McapRecorder, git_state
+from recorders.output import OutputBusy, OutputExists, OutputFile
 from recorders.schema import (
     CLASSES,
     FORMAT_VERSION,
@@ -67,7 +67,6 @@ from recorders.schema import (
 from .recheck import _compare, check_attempt
 from .run import rebuild_policy, recompute
 
-RESUMING_SUFFIX = ".resuming"  # the new file, beside the original, until it replaces it
 
 
 class ResumeError(ValueError):
@@ -141,14 +140,6 @@ def _decode(topic: str, data: bytes):
     return CLASSES[TOPICS[topic]].FromString(data)
 
 
-def _lock(file, path: Path) -> None:
-    """An exclusive lock, held until the file is closed: one writer per record."""
-    try:
-        fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        raise ResumeError(f"{path} is being written by another process (locked); refusing to resume it") from None
-
-
 def file_digest(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -169,29 +160,24 @@ class Resumption:
     started: RunStarted
     kept_iterations: int  # complete iterations copied from the original
     notes: list[str]
-    _temporary: Path | None = None  # the new file while it is beside the original
-    _lock_file: object = None
+    _source_lock: OutputFile | None = None  # with --out: holds the original's lock while we read it
 
     def publish(self) -> None:
-        """Put the new record in place of the original (it holds all of its iterations)."""
-        if self._temporary is None:
-            return
+        """Put the new record at its place: atomically over the original (it holds all of the
+        original's iterations), or at --out."""
         self.recorder.sync()
-        os.replace(self._temporary, self.path)
-        self._temporary = None
+        self.recorder.output.publish()
 
     def abandon(self) -> None:
         """Drop the new file (nothing of the original changes)."""
-        self.recorder.close()
-        if self._temporary is not None:
-            self._temporary.unlink(missing_ok=True)
-            self._temporary = None
+        self.recorder.close()  # an unpublished output is removed
         self.release()
 
     def release(self) -> None:
-        if self._lock_file is not None:
-            self._lock_file.close()
-            self._lock_file = None
+        """Release the original's lock (held until here with --out; otherwise until the recorder closes)."""
+        if self._source_lock is not None:
+            self._source_lock.close()
+            self._source_lock = None
 
 
 def prepare_resume(
@@ -209,22 +195,34 @@ def prepare_resume(
     source = Path(path)
     if not source.is_file():
         raise ResumeError(f"{source}: no such record")
-    lock_file = open(source, "rb")
+    target = Path(out) if out is not None else source
+    in_place = target.resolve() == source.resolve()
+    outputs: list[OutputFile] = []
     try:
-        _lock(lock_file, source)
+        # One writer per record: in place, the replacement holds the original's lock until it is
+        # closed; with --out the original is locked while it is read, and the new file is ours.
+        if in_place:
+            outputs.append(OutputFile.replace(source))
+        else:
+            outputs.append(OutputFile.create(target, force=force))
+            outputs.append(OutputFile.replace(source))
         _refuse_finished(source, iterations)
-        target = Path(out) if out is not None else source
-        if out is not None and target.resolve() == source.resolve():
-            target, out = source, None
-        if out is not None and target.exists() and not force:
-            raise ResumeError(f"{target} exists; refusing to overwrite it (use --force)")
-        temporary = source.with_name(source.name + RESUMING_SUFFIX) if out is None else None
-        resumption = _copy_and_rebuild(source, temporary or target, iterations, force or temporary is not None,
-                                       command_line or [])
-        resumption.path, resumption._temporary, resumption._lock_file = target, temporary, lock_file
+        resumption = _copy_and_rebuild(source, outputs[0], iterations, command_line or [])
+        resumption.path = target
+        resumption._source_lock = None if in_place else outputs[1]
         return resumption
+    except OutputBusy:
+        for o in outputs:
+            o.close()
+        raise ResumeError(f"{source if in_place or len(outputs) == 2 else target} is being written by another "
+                          "process (locked); refusing to resume it") from None
+    except OutputExists as e:
+        for o in outputs:
+            o.close()
+        raise ResumeError(str(e)) from None
     except BaseException:
-        lock_file.close()
+        for o in outputs:
+            o.close()
         raise
 
 
@@ -263,7 +261,7 @@ def _check_config(started: RunStarted, started_message, source: Path) -> None:
                           f"({started.split_test} recorded); continuing it would not be exact")
 
 
-def _copy_and_rebuild(source: Path, dest: Path, iterations: int | None, replace_dest: bool,
+def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
                       command_line: list[str]) -> Resumption:
     metadata: dict = {}
     groups = _groups(source, metadata)
@@ -294,10 +292,10 @@ def _copy_and_rebuild(source: Path, dest: Path, iterations: int | None, replace_
                      "cannot be re-derived from its rounded samples")
 
     compression = _compression(source)
-    recorder = McapRecorder.continuing(dest, seed=config.seed, record_dtype=record_dtype, compression=compression,
-                                       record_batches=started_message.record_batches or "all", force=replace_dest)
+    recorder = McapRecorder.continuing(output.path, seed=config.seed, record_dtype=record_dtype,
+                                       compression=compression, record_batches=started_message.record_batches or "all",
+                                       output=output)
     try:
-        _lock(recorder.file, dest)
         state, kept = _copy(source, groups, first, started, config, recorder, notes)
         # The metadata: the original's, with the resolved config and this resume appended to
         # resumed_from (written after the copied prefix, once the resume point is known; a record
@@ -314,10 +312,9 @@ def _copy_and_rebuild(source: Path, dest: Path, iterations: int | None, replace_
         recorder.write_run_metadata({**run_meta, "config_json": json.dumps(config.to_dict(), sort_keys=True),
                                      "compression": compression, "resumed_from": json.dumps(resumed_from, sort_keys=True)})
     except BaseException:
-        recorder.close()
-        dest.unlink(missing_ok=True)
+        recorder.close()  # (the unpublished new file goes with it)
         raise
-    return Resumption(source, dest, config, state, recorder, replace(started, config=config), kept, notes)
+    return Resumption(source, output.path, config, state, recorder, replace(started, config=config), kept, notes)
 
 
 def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Config, recorder: McapRecorder,

@@ -107,7 +107,7 @@ def test_cut_before_the_run_started_is_refused(references, tmp_path):
         with pytest.raises((ResumeError, RecordingError)) as info:
             resume(cut)
         assert "\n" not in str(info.value)
-        assert cut.read_bytes() == before and not (tmp_path / "early.mcap.resuming").exists()  # nothing changed
+        assert cut.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))  # nothing changed
 
 
 def test_swimmer_cut_and_resume(tmp_path):
@@ -177,7 +177,7 @@ def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, 
     monkeypatch.setattr(McapRecorder, "copy_message", failing)
     with pytest.raises(OSError):
         resume(cut)
-    assert cut.read_bytes() == original and not (tmp_path / "fail.mcap.resuming").exists()
+    assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
     monkeypatch.setattr(McapRecorder, "copy_message", real)
     resume(cut)
     assert_identical(cut, full)
@@ -205,7 +205,7 @@ def test_refusals(references, tmp_path):
     before = tampered.read_bytes()
     with pytest.raises(ResumeError, match="does not re-check"):
         prepare_resume(tampered)
-    assert tampered.read_bytes() == before and not (tmp_path / "tampered.mcap.resuming").exists()
+    assert tampered.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))
     # A record that another process is writing.
     locked = cut_copy(full, chunk_ends(full)[20], tmp_path / "locked.mcap")
     with open(locked, "rb") as f:
