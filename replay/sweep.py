@@ -408,16 +408,29 @@ class RunStatus:
 
 
 class SweepFile:
-    """DIR/sweep.json, rewritten atomically at every change."""
+    """DIR/sweep.json, rewritten atomically at every change. Runs of earlier sweeps into the same
+    DIR that this one does not include are kept (with their last known status), and the earlier
+    command lines are listed in `earlier_command_lines`."""
 
     def __init__(self, out: Path, command_line: list[str], executor: str, workers: int, options: RecordOptions) -> None:
         self.path = out / SWEEP_FILE
         self.head = {"command_line": " ".join(command_line), "created_unix": time.time(), "executor": executor,
                      "workers": workers, "record_options": asdict(options)}
+        self.earlier: list[dict] = []
+        try:
+            previous = json.loads(self.path.read_text())
+            self.earlier = [r for r in previous.get("runs", []) if isinstance(r, dict) and "name" in r]
+            history = previous.get("earlier_command_lines", []) + [previous.get("command_line", "")]
+            self.head["earlier_command_lines"] = [c for c in history if isinstance(c, str) and c]
+        except (OSError, ValueError, AttributeError):
+            pass  # none yet, or unreadable: this sweep starts it afresh
 
     def write(self, runs: list[RunStatus]) -> None:
-        doc = {**self.head, "updated_unix": time.time(), "runs": [r.as_dict() for r in runs],
-               "counts": {s: sum(r.status == s for r in runs)
+        mine = [r.as_dict() for r in runs]
+        names = {r["name"] for r in mine}
+        every = [r for r in self.earlier if r["name"] not in names] + mine
+        doc = {**self.head, "updated_unix": time.time(), "runs": every,
+               "counts": {s: sum(r.get("status") == s for r in every)
                           for s in ("done", "running", "pending", "failed", "interrupted")}}
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".sweep-", suffix=".json")
         with os.fdopen(fd, "w") as f:
