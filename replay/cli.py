@@ -37,7 +37,7 @@ from .calibrate import NULLS
 from .commands import WRITE_FAILED, run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
-from .report import report
+from .report import ReportError, report
 from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_seeds, plan, sweep
 
 DESCRIPTION = """\
@@ -572,7 +572,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     try:
         result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
-    except ValueError as e:
+    except ReportError as e:
         print(f"gaps report: error: {e}", file=sys.stderr)
         return 2
     for path, why in result.unreadable:

@@ -58,6 +58,10 @@ CSV_COLUMNS = (
 )
 
 
+class ReportError(ValueError):
+    """Nothing to report; the message is one line for the user."""
+
+
 @dataclass
 class RunRecord:
     """The numbers of one record that the report uses."""
@@ -187,15 +191,15 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
 
 
 def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "") -> Report:
-    """Read every record under `folder` and write the report files there. Raises ValueError
+    """Read every record under `folder` and write the report files there. Raises ReportError
     when there is nothing to report (no readable record)."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"{folder} is not a directory")
+        raise ReportError(f"{folder} is not a directory")
     runs, unreadable = collect(folder)
     if not runs:
         why = f"; unreadable: {unreadable[0][0]}: {unreadable[0][1]}" if unreadable else ""
-        raise ValueError(f"no readable GAPS record (*.mcap) under {folder}{why}")
+        raise ReportError(f"no readable GAPS record (*.mcap) under {folder}{why}")
     rows = summarize(runs, paper)
     incomplete = [r.path for r in runs if not (r.complete and r.finished == "iterations"
                                                  and r.iterations == r.iterations_configured)]
@@ -457,8 +461,8 @@ def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper
         algos = sorted({r.algo for r in runs if r.env == env})
         for i, algo in enumerate(algos):
             values = [r.final_J for r in runs if r.env == env and r.algo == algo and r.final_J is not None]
-            jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else [0.0]
-            ax.scatter(i + np.asarray(jitter), values, color=ALGO_COLORS.get(algo), s=18, zorder=3)
+            jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else np.zeros(len(values))
+            ax.scatter(i + jitter, values, color=ALGO_COLORS.get(algo), s=18, zorder=3)
             row = next(r for r in rows if r["env"] == env and r["algo"] == algo)
             if math.isfinite(row["J_mean"]):
                 ax.hlines(row["J_mean"], i - 0.25, i + 0.25, color="k", lw=1.2, zorder=4)

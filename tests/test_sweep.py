@@ -150,6 +150,8 @@ def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     folder.mkdir()
     for s in specs[:2]:
         (folder / s.path.name).write_bytes(s.path.read_bytes())
+    cut = specs[4].path.read_bytes()  # a run still going (or crashed): no evaluation, no summary
+    (folder / specs[4].path.name).write_bytes(cut[: len(cut) // 2])
     bad = folder / "broken.mcap"
     data = bytearray(specs[2].path.read_bytes())
     data[len(data) // 2] ^= 0xFF  # a flipped byte inside a chunk
@@ -159,6 +161,7 @@ def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     assert "broken.mcap" in done.stderr and "left out" in done.stderr
     md = (folder / "report.md").read_text()
     assert "Unreadable, left out" in md and "broken.mcap" in md
+    assert "Incomplete run" in md and specs[4].path.name in md and "No recorded evaluation" in md
 
 
 @pytest.mark.parametrize("args", [
