@@ -296,6 +296,7 @@ def test_kill_9_at_ten_random_moments(name, tmp_path):
     duration = time.monotonic() - reference_time
     rng = np.random.default_rng(np.random.SeedSequence(len(name)))
     kept = _kill_and_resume_trials(name, list(rng.uniform(0.0, 1.2 * duration, 10)), tmp_path)
+    print(f"{name}: complete iterations kept by the 10 kills (-1: before the run's start): {kept}")
     assert sum(k > 0 for k in kept) >= 5, kept  # most kills land mid-run
 
 
