@@ -214,7 +214,8 @@ def prepare_resume(
     except OutputBusy:
         for o in outputs:
             o.close()
-        raise ResumeError(f"{source if in_place or len(outputs) == 2 else target} is being written by another "
+        # (with --out the new file is taken first: if that worked, the original is the busy one)
+        raise ResumeError(f"{source if in_place or outputs else target} is being written by another "
                           "process (locked); refusing to resume it") from None
     except OutputExists as e:
         for o in outputs:

@@ -212,6 +212,10 @@ def test_refusals(references, tmp_path):
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         with pytest.raises(ResumeError, match="locked"):
             prepare_resume(locked)
+        # With --out, the message names the file that is locked (the original), not the new one.
+        with pytest.raises(ResumeError, match=f"^{locked} is being written by another process"):
+            prepare_resume(locked, out=tmp_path / "new.mcap")
+        assert not (tmp_path / "new.mcap").exists()
     # A diverged run is not continued.
     diverged = tmp_path / "diverged.mcap"
     rec = McapRecorder(diverged, command_line=["test"])
