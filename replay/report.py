@@ -457,8 +457,8 @@ def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper
         algos = sorted({r.algo for r in runs if r.env == env})
         for i, algo in enumerate(algos):
             values = [r.final_J for r in runs if r.env == env and r.algo == algo and r.final_J is not None]
-            jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else [0.0]
-            ax.scatter(i + np.asarray(jitter), values, color=ALGO_COLORS.get(algo), s=18, zorder=3)
+            jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else np.zeros(len(values))
+            ax.scatter(i + jitter, values, color=ALGO_COLORS.get(algo), s=18, zorder=3)  # (none: no evaluation yet)
             row = next(r for r in rows if r["env"] == env and r["algo"] == algo)
             if math.isfinite(row["J_mean"]):
                 ax.hlines(row["J_mean"], i - 0.25, i + 0.25, color="k", lw=1.2, zorder=4)

@@ -161,6 +161,19 @@ def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     assert "Unreadable, left out" in md and "broken.mcap" in md
 
 
+def test_report_of_runs_without_an_evaluation(tmp_path):
+    """A group whose records all lack /run/evaluation (cut short: a sweep still running) is
+    reported with what it has; the final-J figure does not fail on it."""
+    full = reference(Config(env="lqr1d", algo="gaps", iterations=12, eval_episodes=50), tmp_path / "full.mcap")
+    folder = tmp_path / "cut"
+    folder.mkdir()
+    data = full.read_bytes()
+    (folder / "lqr1d-gaps-seed0.mcap").write_bytes(data[: len(data) // 2])
+    result = report(folder)
+    assert [r.final_J for r in result.runs] == [None] and (folder / "figures" / "final-J.png").exists()
+    assert "No recorded evaluation" in (folder / "report.md").read_text()
+
+
 @pytest.mark.parametrize("args", [
     ["sweep", "--env", "lqr1d,nope", "--out", "D"],
     ["sweep", "--env", "lqr1d", "--seeds", "0", "--out", "D"],
