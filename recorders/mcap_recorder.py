@@ -345,6 +345,10 @@ class McapRecorder:
         self._writer.wait()
         self.output.sync()
 
+    def copy_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write a metadata record of the original as it stands."""
+        self._writer.add_metadata(name, data)
+
     def copy_message(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
         """Write an already-serialized message of `topic` as it stands (times and bytes kept)."""
         self._writer.add_message(self._channel(topic), log_time, data, publish_time)

@@ -297,10 +297,15 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
                                        compression=compression, record_batches=started_message.record_batches or "all",
                                        output=output)
     try:
+        # The record starts as a live one does, with the metadata read before its first chunk, so
+        # a cut anywhere in the continued record leaves a record that still resumes.
+        for name, data in metadata.items():
+            recorder.copy_metadata(name, data)
         state, kept = _copy(source, groups, first, started, config, recorder, notes)
-        # The metadata: the original's, with the resolved config and this resume appended to
+        # The metadata again: the original's, with the resolved config and this resume appended to
         # resumed_from (written after the copied prefix, once the resume point is known; a record
-        # resumed before has its metadata there too, so it is known only after the copy).
+        # resumed before has its latest metadata there too, so it is known only after the copy;
+        # readers take the last record of a name).
         run_meta = metadata.get("gaps.run")
         if run_meta is None:
             raise ResumeError(f"{source}: no gaps.run metadata; not a GAPS record")

@@ -161,6 +161,22 @@ def test_resume_twice_and_out_leaves_the_original(references, tmp_path):
     assert [e["resumed_at_iteration"] for e in json.loads(meta["gaps.run"]["resumed_from"])] == [41, 90]
 
 
+def test_a_resumed_record_cut_inside_its_copied_prefix_resumes_again(references, tmp_path):
+    """A resumed record starts like a live one (its metadata before the first chunk), so a cut
+    anywhere in it, also before the iteration it was resumed at, still resumes."""
+    full = references["gaps-lqr1d-constant"]
+    ends = chunk_ends(full)
+    path = cut_copy(full, ends[150], tmp_path / "again.mcap")
+    resume(path)
+    assert_identical(path, full)
+    cut_copy(path, chunk_ends(path)[60], path)
+    resume(path)
+    assert_identical(path, full)
+    with open(path, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert [e["resumed_at_iteration"] for e in json.loads(meta["gaps.run"]["resumed_from"])] == [61]
+
+
 def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, monkeypatch):
     full = references["gaps-lqr1d-constant"]
     cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "fail.mcap")
