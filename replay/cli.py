@@ -345,7 +345,7 @@ class StopRequest:
     are complete; a second one stops at once, but never inside a recorder call (`guard`): it takes
     effect when that call returns, so no file is left half-written. While the files are closed
     (`closing`) signals are only counted, and afterwards (`finishing`) one stops the final
-    evaluation. Placed last in the recorder chain, it raises KeyboardInterrupt only once every
+    evaluation; before training (`starting`, e.g. while `gaps resume` copies a record) one stops at once. Placed last in the recorder chain, it raises KeyboardInterrupt only once every
     recorder has the completed iteration. The exit code is 128 + the first signal's number.
     """
 
@@ -378,7 +378,7 @@ class StopRequest:
             self.signum = signum
         if self.phase == "closing":
             return
-        if self.phase == "finishing":
+        if self.phase in ("starting", "finishing"):
             raise StopNow
         if not self.requested:
             self.requested = True
@@ -507,9 +507,19 @@ def _summary(result, elapsed: float) -> str:
 
 def _resume(args: argparse.Namespace) -> int:
     command_line = ["gaps", *sys.argv[1:]]
+    # While the record is copied, SIGTERM and SIGHUP stop at once like Ctrl-C: the copy is removed
+    # and the original stays as it was (by default they would kill the process and leave the copy).
+    starting = StopRequest()
+    starting.phase = "starting"
     try:
-        res = prepare_resume(args.run, iterations=args.iterations, out=args.out, force=args.force,
-                             command_line=command_line)
+        with starting:
+            res = prepare_resume(args.run, iterations=args.iterations, out=args.out, force=args.force,
+                                 command_line=command_line)
+            try:
+                res.publish()
+            except BaseException:
+                res.abandon()  # (the copy is removed; the original stays, or was replaced by a complete copy)
+                raise
     except NothingToResume as e:
         print(f"gaps resume: {e}")
         return 0
@@ -519,11 +529,10 @@ def _resume(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"gaps resume: error: {e.filename or args.run}: {e.strerror}", file=sys.stderr)
         return 2
-    try:
-        res.publish()
-    except BaseException:
-        res.abandon()
-        raise
+    except KeyboardInterrupt:
+        print(f"\ngaps resume: interrupted before training continued; {args.run} holds what it held",
+              file=sys.stderr)
+        return starting.exit_code
     c = res.config
     print(f"gaps resume: {res.path}: continuing {c.algo} on {c.env}, seed {c.seed}, at iteration "
           f"{res.kept_iterations} of {c.iterations}", file=sys.stderr)

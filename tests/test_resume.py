@@ -199,6 +199,33 @@ def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, 
     assert_identical(cut, full)
 
 
+SIGNAL_DURING_COPY = """
+import os, signal, sys
+from recorders.mcap_recorder import McapRecorder
+from replay.cli import main
+real, calls = McapRecorder.copy_message, [0]
+def copy_message(self, *args):
+    calls[0] += 1
+    if calls[0] == 300:
+        os.kill(os.getpid(), getattr(signal, sys.argv[2]))
+    return real(self, *args)
+McapRecorder.copy_message = copy_message
+sys.exit(main(["resume", sys.argv[1], "--no-rerun", "--quiet"]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_record_is_copied_leaves_the_original_and_no_temporary_file(sig, references, tmp_path):
+    full = references["gaps-lqr1d-constant"]
+    cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "sig.mcap")
+    original = cut.read_bytes()
+    done = subprocess.run([sys.executable, "-c", SIGNAL_DURING_COPY, str(cut), sig], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
+    assert done.returncode == 128 + getattr(signal, sig), done.stderr
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
+
+
 def test_refusals(references, tmp_path):
     full = references["gaps-lqr1d-constant"]
     not_mcap = tmp_path / "x.mcap"
