@@ -34,7 +34,7 @@ from recorders.rerun_view import to_rerun, view
 
 from ._startup import is_gaps_command
 from .calibrate import NULLS
-from .commands import WRITE_FAILED, run_command
+from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import report
@@ -527,6 +527,10 @@ def _resume(args: argparse.Namespace) -> int:
         print(f"gaps resume: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
+        if e.errno in WRITE_ERRNOS:  # a full disk while copying: not a bad argument
+            print(f"gaps resume: error: cannot write the continued record {args.out or 'beside ' + args.run}: "
+                  f"{e.strerror}; {args.run} is unchanged", file=sys.stderr)
+            return WRITE_FAILED
         print(f"gaps resume: error: {e.filename or args.run}: {e.strerror}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -338,7 +338,7 @@ COMMANDS = {
 
 
 WRITE_FAILED = 74  # EX_IOERR of sysexits.h: an output could not be written (full disk, I/O error)
-_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.ETIMEDOUT}
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.ETIMEDOUT}
 
 
 def run_command(args) -> int:
@@ -351,7 +351,7 @@ def run_command(args) -> int:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except OSError as e:
         print(f"gaps replay: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
-        if e.errno in _WRITE_ERRNOS:
+        if e.errno in WRITE_ERRNOS:
             return WRITE_FAILED
     except (IndexError, ValueError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)

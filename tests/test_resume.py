@@ -12,6 +12,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -223,6 +224,19 @@ def test_a_signal_while_the_record_is_copied_leaves_the_original_and_no_temporar
                           env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
     assert done.returncode == 128 + getattr(signal, sig), done.stderr
     assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_full_disk_while_the_record_is_copied_is_exit_74_and_changes_nothing(references, tmp_path):
+    full = references["gaps-lqr1d-constant"]
+    cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "full-disk.mcap")
+    original = cut.read_bytes()
+    limit = len(original) // 2  # the copy cannot be completed: EFBIG, as a full disk gives ENOSPC
+    done = subprocess.run([sys.executable, "-m", "replay.cli", "resume", str(cut), "--no-rerun", "--quiet"],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120,
+                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
+    assert done.returncode == 74, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "unchanged" in done.stderr, done.stderr
     assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
 
 
