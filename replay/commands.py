@@ -350,7 +350,8 @@ def run_command(args) -> int:
     except (RecordingError, FileExistsError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except OSError as e:
-        print(f"gaps replay: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"gaps replay: error: {where}{e.strerror or e}", file=sys.stderr)
         if e.errno in WRITE_ERRNOS:
             return WRITE_FAILED
     except (IndexError, ValueError) as e:

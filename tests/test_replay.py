@@ -435,3 +435,33 @@ def test_policy_predict_one_state_or_a_batch(recorded):
     text = repr(policy)
     assert text.startswith("PiecewisePolicy(3 regions of a 1-D state, Gaussian means (dA=1), sigma=0.3162, theta=[[")
     assert "\n" not in text and len(text) < 200
+
+
+def test_export_rows_are_the_live_iterations(recorded, tmp_path):
+    """`gaps replay export` (CSV and Parquet) and `Run.scalars()`: one row per iteration, equal
+    to what training emitted; an existing file is refused, a missing folder is one clean line."""
+    import pandas as pd  # noqa: PLC0415 - third-party, only this test
+
+    path, live = recorded
+    done = [e for e in live.events if isinstance(e, IterationDone)]
+    split_at = {e.iteration for e in live.events if isinstance(e, SplitApplied)}
+    want = pd.DataFrame({
+        "iteration": [e.iteration for e in done], "epoch": [e.epoch for e in done], "J": [e.J for e in done],
+        "J_stderr": [e.J_stderr for e in done], "grad_norm": [e.grad_norm for e in done],
+        "convergence_statistic": [e.convergence_statistic for e in done], "step_size": [e.step_size for e in done],
+        "regions": [e.n_regions_before for e in done], "parameters": [len(e.params_before) for e in done],
+        "split": [e.iteration in split_at for e in done],
+    })
+    csv_path, parquet_path = tmp_path / "it.csv", tmp_path / "it.parquet"
+    assert gaps_cli("replay", "export", str(path), "--csv", str(csv_path)).returncode == 0
+    assert gaps_cli("replay", "export", str(path), "--parquet", str(parquet_path)).returncode == 0
+    with replay.open(path) as run:
+        frame = run.scalars()
+    for got in (frame, pd.read_csv(csv_path), pd.read_parquet(parquet_path)):
+        pd.testing.assert_frame_equal(got[list(want.columns)], want, check_exact=True, check_dtype=False)
+    before = csv_path.read_bytes()
+    again = gaps_cli("replay", "export", str(path), "--csv", str(csv_path))
+    assert again.returncode == 2 and "exists" in again.stderr and csv_path.read_bytes() == before
+    nowhere = gaps_cli("replay", "export", str(path), "--csv", str(tmp_path / "no" / "such" / "it.csv"))
+    assert nowhere.returncode == 2 and len(nowhere.stderr.strip().splitlines()) == 1, nowhere.stderr
+    assert "error: :" not in nowhere.stderr and "Traceback" not in nowhere.stderr, nowhere.stderr
