@@ -27,6 +27,8 @@ import threading
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import resource_tracker
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -50,6 +52,8 @@ MAX_SEEDS = 10_000
 # Settings that cannot change what a run records (the engine is bit-identical at any thread count).
 NOT_RESULT_SETTINGS = ("threads",)
 SWEEP_FILE = "sweep.json"
+WORKER_DIED = ("a worker process died (killed, e.g. out of memory) and the runs in progress were stopped; "
+               "run the sweep again to continue their records")
 
 
 class SweepError(ValueError):
@@ -181,6 +185,11 @@ def run_summary(run) -> dict:
 
 # -- one run, in a worker ---------------------------------------------------------------------
 
+def running_marker(path: Path) -> Path:
+    """RECORD.mcap.running: the host and pid of the process running it, while it runs."""
+    return path.with_name(path.name + ".running")
+
+
 class StopWhenSet:
     """Raises KeyboardInterrupt after an iteration once `event` is set, or once the process that
     started this worker is gone: the run ends cleanly (RunFinished 'interrupted', a complete
@@ -210,7 +219,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
     config = Config.from_dict(spec["config"])
     path = Path(spec["path"])
     opts = RecordOptions(**options)
-    marker = path.with_name(path.name + ".running")
+    marker = running_marker(path)
     marker.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started_unix": time.time()}))
     outcome = {"status": "failed", "error": "", "resumed": False}
     try:
@@ -269,13 +278,32 @@ _WORKER_STOP = None  # the sweep's stop event, in a local worker process
 def _init_local_worker(stop) -> None:
     global _WORKER_STOP
     _WORKER_STOP = stop
-    # Ctrl-C reaches every process of the terminal's group; the sweep decides, and asks runs to
-    # stop after their current iteration through the event.
+    # A signal to the sweep's process group (Ctrl-C, kill -TERM -PGID, a closed terminal's SIGHUP)
+    # must reach only the sweep, which asks the runs to stop after their current iteration through
+    # the event: the worker leaves the group (and ignores Ctrl-C until it has).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.setsid()
 
 
 def _run_local(spec: dict, options: dict, command_line: list[str], force: bool, parent: int) -> dict:
-    return run_one(spec, options, command_line, force, _WORKER_STOP, parent)
+    outcome = run_one(spec, options, command_line, force, _WORKER_STOP, parent)
+    if os.getppid() != parent:  # the sweep is gone (kill -9): nobody reads the outcome or sends more work
+        os._exit(0)
+    return outcome
+
+
+def _start_resource_tracker() -> None:
+    """multiprocessing's helper process, started now with SIGHUP ignored (it ignores SIGINT and
+    SIGTERM itself; an ignored disposition survives exec): a closed terminal's SIGHUP to the
+    sweep's group must not kill it, or the sweep ends with its traceback."""
+    if threading.current_thread() is not threading.main_thread():
+        resource_tracker.ensure_running()
+        return
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(signal.SIGHUP, previous)
 
 
 class LocalExecutor:
@@ -284,18 +312,39 @@ class LocalExecutor:
     name = "local"
 
     def __init__(self, workers: int) -> None:
-        context = multiprocessing.get_context("spawn")
-        self.stop = context.Event()
+        self.context = multiprocessing.get_context("spawn")
+        _start_resource_tracker()
+        self.stop = self.context.Event()
         self.workers = workers
-        self.pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_local_worker,
-                                        initargs=(self.stop,))
+        self.pool = self._new_pool()
+        self._markers: dict = {}  # future -> the run's marker, removed here if its worker dies
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(self.workers, mp_context=self.context, initializer=_init_local_worker,
+                                   initargs=(self.stop,))
 
     def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
-        return self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        try:
+            future = self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        except BrokenProcessPool:  # a worker died: the remaining runs go to a new pool
+            self.pool.shutdown(wait=False)
+            self.pool = self._new_pool()
+            future = self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        self._markers[future] = running_marker(Path(spec["path"]))
+        return future
 
     def wait_any(self, handles, timeout: float):
         done, _ = wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)
-        return [(h, h.result()) for h in done]
+        out = []
+        for h in done:
+            marker = self._markers.pop(h, None)
+            try:
+                out.append((h, h.result()))
+            except BrokenProcessPool:  # its record reads up to its last complete iteration and can be continued
+                if marker is not None:
+                    marker.unlink(missing_ok=True)
+                out.append((h, {"status": "failed", "error": WORKER_DIED}))
+        return out
 
     def request_stop(self, handles) -> None:
         self.stop.set()

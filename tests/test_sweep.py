@@ -218,3 +218,70 @@ def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
     assert again.returncode == 0, again.stderr
     for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
         assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
+
+
+def _start_sweep(out: Path, seeds: int = 2) -> tuple[list[str], subprocess.Popen]:
+    """A sweep in its own process group, returned once its runs are training."""
+    args = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", str(seeds), "--out", str(out), "--workers", "2",
+            "--iterations", "2000", "--no-rerun", "--eval-episodes", "200"]
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("*.mcap"))) < 2:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    return args, proc
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and "spawn_main" in (stat.parent / "cmdline").read_text():
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _assert_consistent(out: Path) -> dict:
+    """sweep.json says what is on disk: nothing 'running', no run marker left."""
+    doc = json.loads((out / "sweep.json").read_text())
+    assert all(r["status"] != "running" for r in doc["runs"]), [r["status"] for r in doc["runs"]]
+    assert not list(out.glob("*.running"))
+    return doc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_to_the_process_group_stops_the_sweep_cleanly(sig, tmp_path):
+    """kill -TERM -PGID (a batch scheduler, a container stop) or a closed terminal (SIGHUP) reach
+    every worker too: the runs end as interrupted records, as with Ctrl-C."""
+    out = tmp_path / "group"
+    _, proc = _start_sweep(out)
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    doc = _assert_consistent(out)
+    interrupted = [r for r in doc["runs"] if r["status"] == "interrupted"]
+    assert interrupted, doc["runs"]
+    for r in interrupted:
+        with open_run(r["path"]) as run:
+            assert run.complete and run.finished.reason == "interrupted"
+
+
+def test_a_killed_worker_fails_its_run_and_the_sweep_goes_on(tmp_path):
+    out = tmp_path / "killed"
+    args, proc = _start_sweep(out, seeds=3)
+    workers = _children(proc.pid)
+    assert len(workers) == 2, workers
+    os.kill(workers[0], signal.SIGKILL)  # e.g. the out-of-memory killer
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 1 and "Traceback" not in err, err
+    assert "worker process died" in err
+    doc = _assert_consistent(out)
+    assert [r["status"] for r in doc["runs"]].count("done") >= 1, doc["runs"]
+    again = cli(*args)  # continues what the dead worker left, exactly
+    assert again.returncode == 0, again.stderr
+    for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
+        assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
