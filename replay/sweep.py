@@ -260,6 +260,11 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             outcome["error"] = f"the run ended: {finished}"
     except KeyboardInterrupt:
         outcome["status"] = "interrupted"
+        try:  # what the record holds now (it ended as an interrupted run)
+            with open_run(path) as run:
+                outcome.update(run_summary(run))
+        except (RecordingError, OSError):
+            pass
     except Exception as e:  # a failed run is reported; the sweep goes on with the others
         first = str(e).splitlines()[0] if str(e) else ""
         outcome["error"] = f"{type(e).__name__}: {first}"[:500]

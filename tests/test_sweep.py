@@ -268,6 +268,8 @@ def test_a_signal_to_the_process_group_stops_the_sweep_cleanly(sig, tmp_path):
     for r in interrupted:
         with open_run(r["path"]) as run:
             assert run.complete and run.finished.reason == "interrupted"
+            assert r["iterations"] == run.n_iterations > 0  # what the record holds
+    assert "stopped after" in err
 
 
 def test_a_killed_worker_fails_its_run_and_the_sweep_goes_on(tmp_path):
