@@ -32,7 +32,7 @@ from multiprocessing import resource_tracker
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import zstandard
+from mcap.reader import make_reader
 
 from gaps.config import Config, ConfigError
 from gaps.envs import MUJOCO_ENVS
@@ -41,6 +41,7 @@ from gaps.train import train
 from recorders import codec
 from recorders.mcap_reader import RecordingError
 from recorders.mcap_recorder import RECORD_DTYPES, McapRecorder
+from recorders.schema import log_time
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.rerun_view import to_rerun
 
@@ -562,10 +563,12 @@ def _duration(seconds: float) -> str:
 
 
 def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: RecordOptions, scratch: Path) -> dict:
-    """Bytes each (env, algo) is expected to write: one iteration recorded for real (in
-    `scratch`), times the iterations still to run. With --record-batches searches the batch
-    counts at most once per convergence window (an attempt needs a window of its epoch)."""
-    per: dict[tuple[str, str], tuple[int, int]] = {}
+    """Bytes each run is expected to write, from a two-iteration record of each (env, algo) made
+    for real (in `scratch`): the file's fixed part (header, schemas, metadata, the run's start,
+    summary) once, plus the second iteration's chunk per iteration still to run. With
+    --record-batches searches the batch counts at most once per convergence window (an attempt
+    needs a window of its epoch), and never for GPOMDP (it does not search)."""
+    per: dict[tuple[str, str], tuple[int, int, int]] = {}  # (fixed, per iteration, of which the batch)
     for spec in specs:
         key = (spec.config.env, spec.config.algo)
         if key in per or remaining.get(spec.name, 0) == 0:
@@ -574,27 +577,32 @@ def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: Re
         events = ListRecorder()
         rec = McapRecorder(probe, force=True, record_dtype=options.record_dtype, compression=options.compression)
         try:
-            train(Config(**{**spec.config.to_dict(), "iterations": 1, "eval_episodes": 0}), Tee(rec, events))
+            train(Config(**{**spec.config.to_dict(), "iterations": 2, "eval_episodes": 0}), Tee(rec, events))
         finally:
             rec.close()
-        total = probe.stat().st_size
-        probe.unlink()
-        (it,) = events.of(IterationDone)
-        message = codec.encode_iteration(it, RECORD_DTYPES[options.record_dtype])["/iteration/batch"]
-        batch = len(zstandard.ZstdCompressor().compress(message.SerializeToString())) if options.compression != "none" \
-            else message.ByteSize()
-        per[key] = (total, batch)
+        try:
+            total = probe.stat().st_size
+            with open(probe, "rb") as f:
+                chunks = make_reader(f).get_summary().chunk_indexes
+        finally:
+            probe.unlink(missing_ok=True)
+        second = next(c for c in chunks if c.message_start_time == log_time(1))  # (the first holds the schemas)
+        iteration = second.chunk_length + second.message_index_length
+        message = codec.encode_iteration(events.of(IterationDone)[1], RECORD_DTYPES[options.record_dtype])
+        batch = iteration * message["/iteration/batch"].ByteSize() / max(second.uncompressed_size, 1)
+        per[key] = (max(total - 2 * iteration, 0), iteration, int(batch))
     out = {}
     for spec in specs:
         n = remaining.get(spec.name, 0)
         if n == 0:
             continue
-        total, batch = per[(spec.config.env, spec.config.algo)]
+        fixed, iteration, batch = per[(spec.config.env, spec.config.algo)]
         if options.record_batches == "all":
-            size = total * n
+            size = fixed + iteration * n
         else:
-            with_batch = n / spec.config.convergence_window if options.record_batches == "searches" else 0
-            size = (total - batch) * n + batch * with_batch
+            searches = spec.config.algo == "gaps" and options.record_batches == "searches"
+            with_batch = n / spec.config.convergence_window if searches else 0
+            size = fixed + (iteration - batch) * n + batch * with_batch
         out[spec.name] = int(size)
     return out
 

@@ -24,7 +24,7 @@ from gaps import Config, train
 from recorders.mcap_recorder import McapRecorder
 from replay.report import report
 from replay.run import open_run
-from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, sweep
+from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, projected_bytes, sweep
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = {"iterations": 30, "eval_episodes": 300, "batch": 40}
@@ -287,3 +287,22 @@ def test_a_killed_worker_fails_its_run_and_the_sweep_goes_on(tmp_path):
     assert again.returncode == 0, again.stderr
     for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
         assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
+
+
+@pytest.mark.parametrize("algo,mode,low", [("gaps", "all", 0.75), ("gaps", "searches", 0.75), ("gaps", "none", 0.4),
+                                           ("gpomdp", "searches", 0.75), ("gpomdp", "none", 0.75)])
+def test_projected_size_is_near_the_real_record(algo, mode, low, tmp_path):
+    """The disk check before a sweep: the projection from a short probe is near the record the run
+    then writes (it was 3-37 times too large: the file's fixed part counted once per iteration).
+    Without batches, GAPS's gradients (N x d per iteration) grow with its regions, which the
+    probe's first iterations do not show: there the projection is low."""
+    (spec,) = plan(["lqr1d"], [algo], [0], {"iterations": 300, "eval_episodes": 0}, tmp_path)
+    options = RecordOptions(record_batches=mode, rerun=False)
+    projected = projected_bytes([spec], {spec.name: 300}, options, tmp_path)[spec.name]
+    rec = McapRecorder(spec.path, command_line=["test"], record_batches=mode)
+    try:
+        train(spec.config, rec)
+    finally:
+        rec.close()
+    assert low <= projected / spec.path.stat().st_size <= 1.25
+    assert not list(tmp_path.glob(".estimate-*"))
