@@ -576,11 +576,11 @@ def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: Re
         probe = scratch / f".estimate-{key[0]}-{key[1]}.mcap"
         events = ListRecorder()
         rec = McapRecorder(probe, force=True, record_dtype=options.record_dtype, compression=options.compression)
-        try:
-            train(Config(**{**spec.config.to_dict(), "iterations": 2, "eval_episodes": 0}), Tee(rec, events))
-        finally:
-            rec.close()
-        try:
+        try:  # (the probe is removed whatever happens, e.g. Ctrl-C: a report would read it)
+            try:
+                train(Config(**{**spec.config.to_dict(), "iterations": 2, "eval_episodes": 0}), Tee(rec, events))
+            finally:
+                rec.close()
             total = probe.stat().st_size
             with open(probe, "rb") as f:
                 chunks = make_reader(f).get_summary().chunk_indexes

@@ -22,6 +22,7 @@ from scipy import stats
 
 from gaps import Config, train
 from recorders.mcap_recorder import McapRecorder
+import replay.sweep as sweep_module
 from replay.report import report
 from replay.run import open_run
 from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, projected_bytes, sweep
@@ -306,3 +307,19 @@ def test_projected_size_is_near_the_real_record(algo, mode, low, tmp_path):
         rec.close()
     assert low <= projected / spec.path.stat().st_size <= 1.25
     assert not list(tmp_path.glob(".estimate-*"))
+
+
+def test_an_interrupted_size_probe_leaves_no_file(tmp_path, monkeypatch):
+    """Ctrl-C while the sweep records its size probe: no .estimate-*.mcap is left (a report
+    would read it as a run)."""
+    real = sweep_module.train
+
+    def interrupted_after_recording(config, recorder):
+        real(config, recorder)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_module, "train", interrupted_after_recording)
+    (spec,) = plan(["lqr1d"], ["gaps"], [0], {"iterations": 50}, tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        projected_bytes([spec], {spec.name: 50}, NO_RERUN, tmp_path)
+    assert not list(tmp_path.iterdir())
