@@ -338,7 +338,7 @@ COMMANDS = {
 
 
 WRITE_FAILED = 74  # EX_IOERR of sysexits.h: an output could not be written (full disk, I/O error)
-_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.ETIMEDOUT}
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.ETIMEDOUT}
 
 
 def run_command(args) -> int:
@@ -350,8 +350,9 @@ def run_command(args) -> int:
     except (RecordingError, FileExistsError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except OSError as e:
-        print(f"gaps replay: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
-        if e.errno in _WRITE_ERRNOS:
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"gaps replay: error: {where}{e.strerror or e}", file=sys.stderr)
+        if e.errno in WRITE_ERRNOS:
             return WRITE_FAILED
     except (IndexError, ValueError) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)

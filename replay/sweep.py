@@ -27,10 +27,12 @@ import threading
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import resource_tracker
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import zstandard
+from mcap.reader import make_reader
 
 from gaps.config import Config, ConfigError
 from gaps.envs import MUJOCO_ENVS
@@ -39,6 +41,7 @@ from gaps.train import train
 from recorders import codec
 from recorders.mcap_reader import RecordingError
 from recorders.mcap_recorder import RECORD_DTYPES, McapRecorder
+from recorders.schema import log_time
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.rerun_view import to_rerun
 
@@ -50,6 +53,8 @@ MAX_SEEDS = 10_000
 # Settings that cannot change what a run records (the engine is bit-identical at any thread count).
 NOT_RESULT_SETTINGS = ("threads",)
 SWEEP_FILE = "sweep.json"
+WORKER_DIED = ("a worker process died (killed, e.g. out of memory) and the runs in progress were stopped; "
+               "run the sweep again to continue their records")
 
 
 class SweepError(ValueError):
@@ -181,6 +186,11 @@ def run_summary(run) -> dict:
 
 # -- one run, in a worker ---------------------------------------------------------------------
 
+def running_marker(path: Path) -> Path:
+    """RECORD.mcap.running: the host and pid of the process running it, while it runs."""
+    return path.with_name(path.name + ".running")
+
+
 class StopWhenSet:
     """Raises KeyboardInterrupt after an iteration once `event` is set, or once the process that
     started this worker is gone: the run ends cleanly (RunFinished 'interrupted', a complete
@@ -210,7 +220,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
     config = Config.from_dict(spec["config"])
     path = Path(spec["path"])
     opts = RecordOptions(**options)
-    marker = path.with_name(path.name + ".running")
+    marker = running_marker(path)
     marker.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started_unix": time.time()}))
     outcome = {"status": "failed", "error": "", "resumed": False}
     try:
@@ -251,6 +261,11 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             outcome["error"] = f"the run ended: {finished}"
     except KeyboardInterrupt:
         outcome["status"] = "interrupted"
+        try:  # what the record holds now (it ended as an interrupted run)
+            with open_run(path) as run:
+                outcome.update(run_summary(run))
+        except (RecordingError, OSError):
+            pass
     except Exception as e:  # a failed run is reported; the sweep goes on with the others
         first = str(e).splitlines()[0] if str(e) else ""
         outcome["error"] = f"{type(e).__name__}: {first}"[:500]
@@ -269,13 +284,32 @@ _WORKER_STOP = None  # the sweep's stop event, in a local worker process
 def _init_local_worker(stop) -> None:
     global _WORKER_STOP
     _WORKER_STOP = stop
-    # Ctrl-C reaches every process of the terminal's group; the sweep decides, and asks runs to
-    # stop after their current iteration through the event.
+    # A signal to the sweep's process group (Ctrl-C, kill -TERM -PGID, a closed terminal's SIGHUP)
+    # must reach only the sweep, which asks the runs to stop after their current iteration through
+    # the event: the worker leaves the group (and ignores Ctrl-C until it has).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.setsid()
 
 
 def _run_local(spec: dict, options: dict, command_line: list[str], force: bool, parent: int) -> dict:
-    return run_one(spec, options, command_line, force, _WORKER_STOP, parent)
+    outcome = run_one(spec, options, command_line, force, _WORKER_STOP, parent)
+    if os.getppid() != parent:  # the sweep is gone (kill -9): nobody reads the outcome or sends more work
+        os._exit(0)
+    return outcome
+
+
+def _start_resource_tracker() -> None:
+    """multiprocessing's helper process, started now with SIGHUP ignored (it ignores SIGINT and
+    SIGTERM itself; an ignored disposition survives exec): a closed terminal's SIGHUP to the
+    sweep's group must not kill it, or the sweep ends with its traceback."""
+    if threading.current_thread() is not threading.main_thread():
+        resource_tracker.ensure_running()
+        return
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(signal.SIGHUP, previous)
 
 
 class LocalExecutor:
@@ -284,18 +318,39 @@ class LocalExecutor:
     name = "local"
 
     def __init__(self, workers: int) -> None:
-        context = multiprocessing.get_context("spawn")
-        self.stop = context.Event()
+        self.context = multiprocessing.get_context("spawn")
+        _start_resource_tracker()
+        self.stop = self.context.Event()
         self.workers = workers
-        self.pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_local_worker,
-                                        initargs=(self.stop,))
+        self.pool = self._new_pool()
+        self._markers: dict = {}  # future -> the run's marker, removed here if its worker dies
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(self.workers, mp_context=self.context, initializer=_init_local_worker,
+                                   initargs=(self.stop,))
 
     def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
-        return self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        try:
+            future = self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        except BrokenProcessPool:  # a worker died: the remaining runs go to a new pool
+            self.pool.shutdown(wait=False)
+            self.pool = self._new_pool()
+            future = self.pool.submit(_run_local, spec, options, command_line, force, os.getpid())
+        self._markers[future] = running_marker(Path(spec["path"]))
+        return future
 
     def wait_any(self, handles, timeout: float):
         done, _ = wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)
-        return [(h, h.result()) for h in done]
+        out = []
+        for h in done:
+            marker = self._markers.pop(h, None)
+            try:
+                out.append((h, h.result()))
+            except BrokenProcessPool:  # its record reads up to its last complete iteration and can be continued
+                if marker is not None:
+                    marker.unlink(missing_ok=True)
+                out.append((h, {"status": "failed", "error": WORKER_DIED}))
+        return out
 
     def request_stop(self, handles) -> None:
         self.stop.set()
@@ -508,10 +563,12 @@ def _duration(seconds: float) -> str:
 
 
 def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: RecordOptions, scratch: Path) -> dict:
-    """Bytes each (env, algo) is expected to write: one iteration recorded for real (in
-    `scratch`), times the iterations still to run. With --record-batches searches the batch
-    counts at most once per convergence window (an attempt needs a window of its epoch)."""
-    per: dict[tuple[str, str], tuple[int, int]] = {}
+    """Bytes each run is expected to write, from a two-iteration record of each (env, algo) made
+    for real (in `scratch`): the file's fixed part (header, schemas, metadata, the run's start,
+    summary) once, plus the second iteration's chunk per iteration still to run. With
+    --record-batches searches the batch counts at most once per convergence window (an attempt
+    needs a window of its epoch), and never for GPOMDP (it does not search)."""
+    per: dict[tuple[str, str], tuple[int, int, int]] = {}  # (fixed, per iteration, of which the batch)
     for spec in specs:
         key = (spec.config.env, spec.config.algo)
         if key in per or remaining.get(spec.name, 0) == 0:
@@ -519,28 +576,33 @@ def projected_bytes(specs: list[RunSpec], remaining: dict[str, int], options: Re
         probe = scratch / f".estimate-{key[0]}-{key[1]}.mcap"
         events = ListRecorder()
         rec = McapRecorder(probe, force=True, record_dtype=options.record_dtype, compression=options.compression)
-        try:
-            train(Config(**{**spec.config.to_dict(), "iterations": 1, "eval_episodes": 0}), Tee(rec, events))
+        try:  # (the probe is removed whatever happens, e.g. Ctrl-C: a report would read it)
+            try:
+                train(Config(**{**spec.config.to_dict(), "iterations": 2, "eval_episodes": 0}), Tee(rec, events))
+            finally:
+                rec.close()
+            total = probe.stat().st_size
+            with open(probe, "rb") as f:
+                chunks = make_reader(f).get_summary().chunk_indexes
         finally:
-            rec.close()
-        total = probe.stat().st_size
-        probe.unlink()
-        (it,) = events.of(IterationDone)
-        message = codec.encode_iteration(it, RECORD_DTYPES[options.record_dtype])["/iteration/batch"]
-        batch = len(zstandard.ZstdCompressor().compress(message.SerializeToString())) if options.compression != "none" \
-            else message.ByteSize()
-        per[key] = (total, batch)
+            probe.unlink(missing_ok=True)
+        second = next(c for c in chunks if c.message_start_time == log_time(1))  # (the first holds the schemas)
+        iteration = second.chunk_length + second.message_index_length
+        message = codec.encode_iteration(events.of(IterationDone)[1], RECORD_DTYPES[options.record_dtype])
+        batch = iteration * message["/iteration/batch"].ByteSize() / max(second.uncompressed_size, 1)
+        per[key] = (max(total - 2 * iteration, 0), iteration, int(batch))
     out = {}
     for spec in specs:
         n = remaining.get(spec.name, 0)
         if n == 0:
             continue
-        total, batch = per[(spec.config.env, spec.config.algo)]
+        fixed, iteration, batch = per[(spec.config.env, spec.config.algo)]
         if options.record_batches == "all":
-            size = total * n
+            size = fixed + iteration * n
         else:
-            with_batch = n / spec.config.convergence_window if options.record_batches == "searches" else 0
-            size = (total - batch) * n + batch * with_batch
+            searches = spec.config.algo == "gaps" and options.record_batches == "searches"
+            with_batch = n / spec.config.convergence_window if searches else 0
+            size = fixed + (iteration - batch) * n + batch * with_batch
         out[spec.name] = int(size)
     return out
 

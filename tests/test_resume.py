@@ -12,6 +12,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -161,6 +162,22 @@ def test_resume_twice_and_out_leaves_the_original(references, tmp_path):
     assert [e["resumed_at_iteration"] for e in json.loads(meta["gaps.run"]["resumed_from"])] == [41, 90]
 
 
+def test_a_resumed_record_cut_inside_its_copied_prefix_resumes_again(references, tmp_path):
+    """A resumed record starts like a live one (its metadata before the first chunk), so a cut
+    anywhere in it, also before the iteration it was resumed at, still resumes."""
+    full = references["gaps-lqr1d-constant"]
+    ends = chunk_ends(full)
+    path = cut_copy(full, ends[150], tmp_path / "again.mcap")
+    resume(path)
+    assert_identical(path, full)
+    cut_copy(path, chunk_ends(path)[60], path)
+    resume(path)
+    assert_identical(path, full)
+    with open(path, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert [e["resumed_at_iteration"] for e in json.loads(meta["gaps.run"]["resumed_from"])] == [61]
+
+
 def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, monkeypatch):
     full = references["gaps-lqr1d-constant"]
     cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "fail.mcap")
@@ -181,6 +198,46 @@ def test_failure_during_resume_leaves_the_original_intact(references, tmp_path, 
     monkeypatch.setattr(McapRecorder, "copy_message", real)
     resume(cut)
     assert_identical(cut, full)
+
+
+SIGNAL_DURING_COPY = """
+import os, signal, sys
+from recorders.mcap_recorder import McapRecorder
+from replay.cli import main
+real, calls = McapRecorder.copy_message, [0]
+def copy_message(self, *args):
+    calls[0] += 1
+    if calls[0] == 300:
+        os.kill(os.getpid(), getattr(signal, sys.argv[2]))
+    return real(self, *args)
+McapRecorder.copy_message = copy_message
+sys.exit(main(["resume", sys.argv[1], "--no-rerun", "--quiet"]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_record_is_copied_leaves_the_original_and_no_temporary_file(sig, references, tmp_path):
+    full = references["gaps-lqr1d-constant"]
+    cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "sig.mcap")
+    original = cut.read_bytes()
+    done = subprocess.run([sys.executable, "-c", SIGNAL_DURING_COPY, str(cut), sig], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
+    assert done.returncode == 128 + getattr(signal, sig), done.stderr
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_full_disk_while_the_record_is_copied_is_exit_74_and_changes_nothing(references, tmp_path):
+    full = references["gaps-lqr1d-constant"]
+    cut = cut_copy(full, chunk_ends(full)[150], tmp_path / "full-disk.mcap")
+    original = cut.read_bytes()
+    limit = len(original) // 2  # the copy cannot be completed: EFBIG, as a full disk gives ENOSPC
+    done = subprocess.run([sys.executable, "-m", "replay.cli", "resume", str(cut), "--no-rerun", "--quiet"],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120,
+                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
+    assert done.returncode == 74, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "unchanged" in done.stderr, done.stderr
+    assert cut.read_bytes() == original and not list(tmp_path.glob(".*.tmp"))
 
 
 def test_refusals(references, tmp_path):
@@ -212,6 +269,10 @@ def test_refusals(references, tmp_path):
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         with pytest.raises(ResumeError, match="locked"):
             prepare_resume(locked)
+        # With --out, the message names the file that is locked (the original), not the new one.
+        with pytest.raises(ResumeError, match=f"^{locked} is being written by another process"):
+            prepare_resume(locked, out=tmp_path / "new.mcap")
+        assert not (tmp_path / "new.mcap").exists()
     # A diverged run is not continued.
     diverged = tmp_path / "diverged.mcap"
     rec = McapRecorder(diverged, command_line=["test"])

@@ -22,9 +22,10 @@ from scipy import stats
 
 from gaps import Config, train
 from recorders.mcap_recorder import McapRecorder
+import replay.sweep as sweep_module
 from replay.report import report
 from replay.run import open_run
-from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, sweep
+from replay.sweep import RecordOptions, SweepError, parse_seeds, plan, projected_bytes, sweep
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = {"iterations": 30, "eval_episodes": 300, "batch": 40}
@@ -164,6 +165,19 @@ def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     assert "Incomplete run" in md and specs[4].path.name in md and "No recorded evaluation" in md
 
 
+def test_report_of_runs_without_an_evaluation(tmp_path):
+    """A group whose records all lack /run/evaluation (cut short: a sweep still running) is
+    reported with what it has; the final-J figure does not fail on it."""
+    full = reference(Config(env="lqr1d", algo="gaps", iterations=12, eval_episodes=50), tmp_path / "full.mcap")
+    folder = tmp_path / "cut"
+    folder.mkdir()
+    data = full.read_bytes()
+    (folder / "lqr1d-gaps-seed0.mcap").write_bytes(data[: len(data) // 2])
+    result = report(folder)
+    assert [r.final_J for r in result.runs] == [None] and (folder / "figures" / "final-J.png").exists()
+    assert "No recorded evaluation" in (folder / "report.md").read_text()
+
+
 @pytest.mark.parametrize("args", [
     ["sweep", "--env", "lqr1d,nope", "--out", "D"],
     ["sweep", "--env", "lqr1d", "--seeds", "0", "--out", "D"],
@@ -208,3 +222,107 @@ def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
     assert again.returncode == 0, again.stderr
     for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
         assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
+
+
+def _start_sweep(out: Path, seeds: int = 2) -> tuple[list[str], subprocess.Popen]:
+    """A sweep in its own process group, returned once its runs are training."""
+    args = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", str(seeds), "--out", str(out), "--workers", "2",
+            "--iterations", "2000", "--no-rerun", "--eval-episodes", "200"]
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("*.mcap"))) < 2:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    return args, proc
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and "spawn_main" in (stat.parent / "cmdline").read_text():
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _assert_consistent(out: Path) -> dict:
+    """sweep.json says what is on disk: nothing 'running', no run marker left."""
+    doc = json.loads((out / "sweep.json").read_text())
+    assert all(r["status"] != "running" for r in doc["runs"]), [r["status"] for r in doc["runs"]]
+    assert not list(out.glob("*.running"))
+    return doc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_to_the_process_group_stops_the_sweep_cleanly(sig, tmp_path):
+    """kill -TERM -PGID (a batch scheduler, a container stop) or a closed terminal (SIGHUP) reach
+    every worker too: the runs end as interrupted records, as with Ctrl-C."""
+    out = tmp_path / "group"
+    _, proc = _start_sweep(out)
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    doc = _assert_consistent(out)
+    interrupted = [r for r in doc["runs"] if r["status"] == "interrupted"]
+    assert interrupted, doc["runs"]
+    for r in interrupted:
+        with open_run(r["path"]) as run:
+            assert run.complete and run.finished.reason == "interrupted"
+            assert r["iterations"] == run.n_iterations > 0  # what the record holds
+    assert "stopped after" in err
+
+
+def test_a_killed_worker_fails_its_run_and_the_sweep_goes_on(tmp_path):
+    out = tmp_path / "killed"
+    args, proc = _start_sweep(out, seeds=3)
+    workers = _children(proc.pid)
+    assert len(workers) == 2, workers
+    os.kill(workers[0], signal.SIGKILL)  # e.g. the out-of-memory killer
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 1 and "Traceback" not in err, err
+    assert "worker process died" in err
+    doc = _assert_consistent(out)
+    assert [r["status"] for r in doc["runs"]].count("done") >= 1, doc["runs"]
+    again = cli(*args)  # continues what the dead worker left, exactly
+    assert again.returncode == 0, again.stderr
+    for spec in plan(["lqr1d"], ["gaps"], [0, 1, 2], {"iterations": 2000, "eval_episodes": 200}, out):
+        assert_identical(spec.path, reference(spec.config, tmp_path / f"ref-{spec.name}.mcap"))
+
+
+@pytest.mark.parametrize("algo,mode,low", [("gaps", "all", 0.75), ("gaps", "searches", 0.75), ("gaps", "none", 0.4),
+                                           ("gpomdp", "searches", 0.75), ("gpomdp", "none", 0.75)])
+def test_projected_size_is_near_the_real_record(algo, mode, low, tmp_path):
+    """The disk check before a sweep: the projection from a short probe is near the record the run
+    then writes (it was 3-37 times too large: the file's fixed part counted once per iteration).
+    Without batches, GAPS's gradients (N x d per iteration) grow with its regions, which the
+    probe's first iterations do not show: there the projection is low."""
+    (spec,) = plan(["lqr1d"], [algo], [0], {"iterations": 300, "eval_episodes": 0}, tmp_path)
+    options = RecordOptions(record_batches=mode, rerun=False)
+    projected = projected_bytes([spec], {spec.name: 300}, options, tmp_path)[spec.name]
+    rec = McapRecorder(spec.path, command_line=["test"], record_batches=mode)
+    try:
+        train(spec.config, rec)
+    finally:
+        rec.close()
+    assert low <= projected / spec.path.stat().st_size <= 1.25
+    assert not list(tmp_path.glob(".estimate-*"))
+
+
+def test_an_interrupted_size_probe_leaves_no_file(tmp_path, monkeypatch):
+    """Ctrl-C while the sweep records its size probe: no .estimate-*.mcap is left (a report
+    would read it as a run)."""
+    real = sweep_module.train
+
+    def interrupted_after_recording(config, recorder):
+        real(config, recorder)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_module, "train", interrupted_after_recording)
+    (spec,) = plan(["lqr1d"], ["gaps"], [0], {"iterations": 50}, tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        projected_bytes([spec], {spec.name: 50}, NO_RERUN, tmp_path)
+    assert not list(tmp_path.iterdir())
