@@ -40,6 +40,30 @@ def serial(specs, folder: Path) -> float:
     return time.perf_counter() - t0
 
 
+def _bare_half(names: list[str], configs: list[dict], folder: str) -> None:
+    for name, config in zip(names, configs):
+        rec = McapRecorder(Path(folder) / name, command_line=["bench"])
+        train(Config.from_dict(config), rec)
+        rec.close()
+
+
+def two_bare_processes(specs, folder: Path) -> float:
+    """The same runs split over two plain processes started at once (spawned, as the sweep's
+    workers are): the anchor of what two cores give without any sweep machinery."""
+    import multiprocessing  # noqa: PLC0415
+
+    ctx = multiprocessing.get_context("spawn")
+    halves = [specs[0::2], specs[1::2]]
+    t0 = time.perf_counter()
+    procs = [ctx.Process(target=_bare_half, args=([s.path.name for s in h], [s.config.to_dict() for s in h], str(folder)))
+             for h in halves]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-ray", action="store_true")
@@ -48,15 +72,24 @@ def main() -> None:
     print(f"load average: {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # 1. parallel speed-up
-        specs = plan(["lqr1d"], ["gaps"], list(range(8)), {"iterations": 1000}, tmp / "par")
-        (tmp / "ser").mkdir()
-        t_serial = serial(specs, tmp / "ser")
-        t0 = time.perf_counter()
-        sweep(specs, tmp / "par", workers=2, options=NO_RERUN, quiet=True)
-        t_par = time.perf_counter() - t0
-        print(f"8 lqr1d GAPS runs x 1000 iterations: serial {t_serial:.2f} s, sweep --workers 2 {t_par:.2f} s -> "
-              f"{t_par / t_serial:.2f} of serial (target <= 0.60)")
+        # 1. parallel speed-up, three times (this machine's second core is noisy), beside the
+        # anchor of the same runs in two bare processes (no sweep machinery): what 2 cores give
+        ratios, bare = [], []
+        for rep in range(3):
+            specs = plan(["lqr1d"], ["gaps"], list(range(8)), {"iterations": 1000}, tmp / f"par{rep}")
+            (tmp / f"ser{rep}").mkdir()
+            t_serial = serial(specs, tmp / f"ser{rep}")
+            t0 = time.perf_counter()
+            sweep(specs, tmp / f"par{rep}", workers=2, options=NO_RERUN, quiet=True)
+            t_par = time.perf_counter() - t0
+            (tmp / f"bare{rep}").mkdir()
+            t_bare = two_bare_processes(specs, tmp / f"bare{rep}")
+            ratios.append(t_par / t_serial)
+            bare.append(t_bare / t_serial)
+            print(f"  8 lqr1d GAPS runs x 1000 iterations: serial {t_serial:.2f} s, sweep --workers 2 {t_par:.2f} s "
+                  f"({t_par / t_serial:.2f}), two bare processes {t_bare:.2f} s ({t_bare / t_serial:.2f})")
+        print(f"parallel speed-up: sweep --workers 2 takes {statistics.median(ratios):.2f} of serial, median of 3 "
+              f"(target <= 0.60); two bare processes with no sweep machinery: {statistics.median(bare):.2f}")
         # 2. executor overhead per run
         n = 12
         tiny = plan(["lqr1d"], ["gpomdp"], list(range(n)), {"iterations": 1, "eval_episodes": 0}, tmp / "tiny")

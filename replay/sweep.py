@@ -184,6 +184,20 @@ def run_summary(run) -> dict:
     }
 
 
+def result_summary(result, wall_s: float) -> dict:
+    """`run_summary` of a run trained whole in this process, from its result (reading the record
+    back cost about a tenth of a short run)."""
+    ev = result.evaluation
+    return {
+        "iterations": int(len(result.J)),
+        "final_J": ev.J if ev is not None else None,
+        "eval_episodes": ev.episodes if ev is not None else None,
+        "params": int(result.policy.params.size),
+        "splits": int(result.n_splits),
+        "wall_time_s": wall_s,
+    }
+
+
 # -- one run, in a worker ---------------------------------------------------------------------
 
 def running_marker(path: Path) -> Path:
@@ -223,6 +237,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
     marker = running_marker(path)
     marker.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started_unix": time.time()}))
     outcome = {"status": "failed", "error": "", "resumed": False}
+    fresh = None
     try:
         state = "missing" if force else existing(RunSpec(config, path)).state
         if state == "differs":
@@ -249,13 +264,19 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             try:
                 if opts.rerun:
                     sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line))
-                train(config, Tee(*sinks, StopWhenSet(stop, parent)))
+                t_train = time.monotonic()
+                fresh = train(config, Tee(*sinks, StopWhenSet(stop, parent)))
+                t_train = time.monotonic() - t_train
             finally:
                 for sink in sinks:
                     sink.close()
-        with open_run(path) as run:
-            outcome.update(run_summary(run))
-            finished = run.finished.reason if run.finished else "cut short"
+        if fresh is not None:  # a whole run in this process: its result says what its record holds
+            outcome.update(result_summary(fresh, t_train))
+            finished = fresh.reason
+        else:  # continued (or left alone): the record says
+            with open_run(path) as run:
+                outcome.update(run_summary(run))
+                finished = run.finished.reason if run.finished else "cut short"
         outcome["status"] = {"iterations": "done", "interrupted": "interrupted"}.get(finished, "failed")
         if outcome["status"] == "failed":
             outcome["error"] = f"the run ended: {finished}"

@@ -326,3 +326,17 @@ def test_an_interrupted_size_probe_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         projected_bytes([spec], {spec.name: 50}, NO_RERUN, tmp_path)
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("env,algo", [("lqr2d", "gaps"), ("minigolf", "gpomdp")])
+def test_a_fresh_runs_summary_is_what_its_record_says(env, algo, tmp_path):
+    """The worker's status line of a fresh run comes from the training result, not from reading
+    the record back: both must agree (wall time aside, measured by each its own way)."""
+    (spec,) = plan([env], [algo], [3], {"iterations": 40, "eval_episodes": 200, "batch": 30}, tmp_path)
+    outcome = sweep_module.run_one(spec.as_dict(), sweep_module.asdict(NO_RERUN), ["test"])
+    with open_run(spec.path) as run:
+        recorded = sweep_module.run_summary(run)
+    assert outcome["status"] == "done"
+    assert {k: outcome[k] for k in recorded if k != "wall_time_s"} == {k: v for k, v in recorded.items() if k != "wall_time_s"}
+    assert recorded["splits"] > 0 or algo == "gpomdp"
+    assert abs(outcome["wall_time_s"] - recorded["wall_time_s"]) < 0.5
