@@ -45,7 +45,9 @@ RECORD_DTYPES = {"float64": "<f8", "float32": "<f4"}
 RECORD_BATCHES = ("all", "searches", "none")  # which iterations keep their batch (/iteration/batch)
 COMPRESSIONS = ("zstd", "lz4", "none")
 FSYNC_POLICIES = ("close", "iteration")
-VERSIONED_PACKAGES = ("gaps-toolkit", "numpy", "scipy", "mcap", "mcap-protobuf-support", "protobuf", "rerun-sdk")
+# (the simulator's versions decide what a MuJoCo episode returns)
+VERSIONED_PACKAGES = ("gaps-toolkit", "numpy", "scipy", "mcap", "mcap-protobuf-support", "protobuf", "rerun-sdk",
+                      "mujoco", "gymnasium")
 
 RecordingExists = OutputExists  # the name callers have used since the first release
 

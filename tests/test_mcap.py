@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from conftest import assert_same
@@ -53,6 +54,7 @@ def test_round_trip_is_bit_identical(lqr2d_run):
     assert run["format_version"] == "1" and run["seed"] == "0" and run["record_dtype"] == "float64"
     assert run["command_line"] == "test" and "git_commit" in run and "git_dirty" in run
     assert rec.metadata["gaps.versions"]["numpy"] == np.__version__
+    assert rec.metadata["gaps.versions"]["mujoco"] == mujoco.__version__
     assert [w[0] for w in rec.wall_clock] == ["start"] + ["iteration"] * 60 + ["finish"]
 
 
