@@ -38,7 +38,8 @@ def describe(path: Path) -> str:
             K = np.array([run.params_at(k)[0] for k in range(run.n_iterations + 1)])
             below = np.flatnonzero(K < 0)
             parts.append(f"K: max {K.max():.3g} at iteration {int(np.argmax(K))}, final {K[-1]:.3g}, first below 0 at "
-                         f"iteration {int(below[0]) if len(below) else 'never'} (K < 0: every putt clips to 1e-5)")
+                         f"iteration {int(below[0]) if len(below) else 'never'} (K < 0: every putt clips to 1e-5), "
+                         f"K < 0 at {len(below) / len(K):.0%} of iterations")
         if c.env in ("swimmer", "halfcheetah", "ant"):
             theta = run.params_at(run.n_iterations)
             last = run.iteration(run.n_iterations - 1)
