@@ -78,18 +78,19 @@ def parse_seeds(text: str) -> list[int]:
             low, high = (int(x) for x in t.split("-", 1))
             if high < low:
                 raise ValueError
-            seeds = list(range(low, high + 1))
+            seeds = range(low, high + 1)
         else:
-            seeds = list(range(int(t)))
+            seeds = range(int(t))
     except ValueError:
         raise SweepError(f"--seeds: a count (5: seeds 0-4), a range (3-7) or a list (0,4,9); got {text!r}") from None
+    # (a range is counted before it becomes a list: --seeds 10^12 must not fill the memory)
+    if (seeds.stop - seeds.start if isinstance(seeds, range) else len(seeds)) > MAX_SEEDS:
+        raise SweepError(f"--seeds {text}: at most {MAX_SEEDS} seeds")
     if not seeds:
         raise SweepError(f"--seeds {text}: no seeds; the number of seeds must be >= 1 (or a range 3-7, or a list 0,4,9)")
     if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise SweepError(f"--seeds {text}: seeds must be distinct and >= 0")
-    if len(seeds) > MAX_SEEDS:
-        raise SweepError(f"--seeds {text}: at most {MAX_SEEDS} seeds")
-    return seeds
+    return list(seeds)
 
 
 @dataclass(frozen=True)

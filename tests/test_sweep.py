@@ -64,6 +64,13 @@ def test_seeds_parse_as_documented():
             parse_seeds(bad)
 
 
+@pytest.mark.parametrize("text", ["10" + "0" * 11, "0-" + "9" * 12, "5-" + "9" * 12])
+def test_a_huge_seed_count_is_refused_before_the_list_is_built(text):
+    """(a count of 10^12 used to build the list first: a MemoryError traceback, or all the memory)"""
+    with pytest.raises(SweepError, match="at most 10000 seeds"):
+        parse_seeds(text)
+
+
 def test_sweep_records_equal_single_runs_and_sweep_json(swept, tmp_path):
     out, specs, result = swept
     assert [r.status for r in result.runs] == ["done"] * 8 and not result.interrupted
