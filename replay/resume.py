@@ -73,6 +73,10 @@ class ResumeError(ValueError):
     """The record cannot be continued exactly; the message is one line for the user."""
 
 
+class NotStarted(ResumeError):
+    """A record of this project cut before its run began: it holds nothing to continue or to lose."""
+
+
 class NothingToResume(Exception):
     """The record is complete: it finished all the iterations asked for."""
 
@@ -268,6 +272,8 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
     groups = _groups(source, metadata)
     first = next(groups, None)
     if first is None or first.log_time != log_time(-1) or "/run/started" not in first.topics:
+        if first is None and "gaps.run" in metadata:
+            raise NotStarted(f"{source}: cut before the run began (no /run/started message)")
         raise ResumeError(f"{source}: no /run/started message; not a GAPS record, or cut before the run began")
     try:
         (started_data,) = first.of("/run/started")

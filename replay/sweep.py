@@ -45,7 +45,7 @@ from recorders.schema import log_time
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.rerun_view import to_rerun
 
-from .resume import NothingToResume, ResumeError, prepare_resume
+from .resume import NothingToResume, NotStarted, ResumeError, prepare_resume
 from .run import open_run
 
 EXECUTORS = ("local", "ray")
@@ -257,8 +257,10 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
                     to_rerun(path, force=True)
             except NothingToResume:
                 pass
-            except ResumeError:  # cannot be continued (e.g. cut before the run began): start afresh
+            except NotStarted:  # cut before the run began: nothing to lose, start afresh
                 state = "missing"
+            except ResumeError as e:  # damaged, foreign, diverged ...: never replaced unless forced
+                raise SweepError(f"{e}; the file is left as it is (--force re-runs it)") from None
         if state == "missing":
             sinks = [McapRecorder(path, force=True, record_dtype=opts.record_dtype, compression=opts.compression,
                                   record_batches=opts.record_batches, command_line=command_line)]

@@ -21,6 +21,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from scipy import stats
 
 from gaps import Config, train
+from gaps.train import TrainingDiverged
 from recorders.mcap_recorder import McapRecorder
 import replay.sweep as sweep_module
 from replay.report import report
@@ -108,6 +109,74 @@ def test_an_incomplete_record_is_continued(swept, tmp_path):
     result = sweep(specs_here, folder, workers=1, options=NO_RERUN, quiet=True)
     assert result.runs[0].status == "done" and result.runs[0].summary["resumed"]
     assert_identical(cut, spec.path)
+
+
+def _foreign_mcap(path: Path) -> Path:
+    """A valid MCAP file of another program."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="another program")
+        channel = w.register_channel("/camera", "json", w.register_schema("s", "jsonschema", b"{}"))
+        for i in range(5):
+            w.add_message(channel, i, b'{"a": 1}', i)
+        w.finish()
+    return path
+
+
+def _damaged_partial(spec, tmp_path: Path) -> bytes:
+    """The bytes of spec's record cut at its 10th iteration, with a flipped byte in its 5th."""
+    full = reference(spec.config, tmp_path / "full.mcap").read_bytes()
+    with open(tmp_path / "full.mcap", "rb") as f:
+        chunks = {c.message_start_time: c for c in make_reader(f).get_summary().chunk_indexes}
+    damaged = bytearray(full[: chunks[sweep_module.log_time(10)].chunk_start_offset])
+    inside = chunks[sweep_module.log_time(5)]
+    damaged[inside.chunk_start_offset + inside.chunk_length // 2] ^= 0xFF
+    return bytes(damaged)
+
+
+@pytest.mark.parametrize("what", ["foreign", "damaged", "diverged"])
+def test_a_record_that_cannot_be_continued_is_not_overwritten(what, tmp_path):
+    """A foreign MCAP file, a damaged record, a diverged run at a run's path: the run fails with
+    a line naming the file and --force, and the file stays as it was (they used to be replaced
+    by a fresh run, silently); --force re-runs it."""
+    settings = {"iterations": 20, "eval_episodes": 0, "batch": 20}
+    if what == "diverged":
+        settings = {"iterations": 50, "eval_episodes": 0, "step_size": 1e6, "optimizer": "constant"}
+    (spec,) = plan(["lqr1d"], ["gpomdp" if what == "diverged" else "gaps"], [0], settings, tmp_path)
+    if what == "foreign":
+        _foreign_mcap(spec.path)
+    elif what == "damaged":
+        spec.path.write_bytes(_damaged_partial(spec, tmp_path))
+    else:
+        with pytest.raises(TrainingDiverged), np.errstate(all="ignore"):
+            reference(spec.config, spec.path)
+    before = spec.path.read_bytes()
+    outcome = sweep_module.run_one(spec.as_dict(), sweep_module.asdict(NO_RERUN), ["test"])
+    assert outcome["status"] == "failed" and spec.path.name in outcome["error"] and "--force" in outcome["error"]
+    assert spec.path.read_bytes() == before
+    result = sweep([spec], tmp_path, workers=1, options=NO_RERUN, quiet=True)
+    assert result.runs[0].status == "failed" and spec.path.read_bytes() == before
+    (entry,) = json.loads((tmp_path / "sweep.json").read_text())["runs"]
+    assert entry["status"] == "failed" and "--force" in entry["error"]
+    forced = sweep_module.run_one(spec.as_dict(), sweep_module.asdict(NO_RERUN), ["test"], force=True)
+    if what == "diverged":  # (it diverges again)
+        assert forced["status"] == "failed" and "TrainingDiverged" in forced["error"]
+    else:
+        assert forced["status"] == "done" and forced["iterations"] == 20
+        assert_identical(spec.path, reference(spec.config, tmp_path / "ref.mcap"))
+
+
+def test_a_record_cut_before_its_run_began_is_started_afresh(tmp_path):
+    (spec,) = plan(["lqr1d"], ["gaps"], [0], {"iterations": 20, "eval_episodes": 0, "batch": 20}, tmp_path)
+    full = reference(spec.config, tmp_path / "full.mcap")
+    with open(full, "rb") as f:
+        first = min(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
+    spec.path.write_bytes(full.read_bytes()[: first + 20])  # the metadata, and a cut inside the run's start
+    outcome = sweep_module.run_one(spec.as_dict(), sweep_module.asdict(NO_RERUN), ["test"])
+    assert outcome["status"] == "done" and not outcome["resumed"]
+    assert_identical(spec.path, full)
 
 
 def _independent_rows(folder: Path) -> dict:
