@@ -193,6 +193,9 @@ def read_recording(path: str | Path) -> Recording:
                     started = _dispatch(rec, topic, _decode(topic, record.data), parts, started)
         except CRCValidationError as e:
             raise RecordingError(f"{path}: CRC check failed after {len(rec.iterations)} complete iterations ({e})") from None
+        except UnicodeDecodeError:  # a damaged byte in a record outside the chunks (no CRC covers those)
+            raise RecordingError(f"{path}: damaged after {len(rec.iterations)} complete iterations "
+                                 "(a text field that is not UTF-8)") from None
         except (EndOfFile, struct.error, RecordLengthLimitExceeded, InvalidMagic) as e:
             rec.problem = f"cut short after {len(rec.iterations)} complete iterations ({type(e).__name__})"
         except McapError as e:

@@ -179,6 +179,23 @@ def test_a_record_cut_before_its_run_began_is_started_afresh(tmp_path):
     assert_identical(spec.path, full)
 
 
+def test_a_record_with_damaged_text_is_a_recording_error(swept, tmp_path):
+    """A flipped byte in a metadata string (not under any CRC) of a record cut short made the
+    reader raise UnicodeDecodeError, and `gaps sweep` print its traceback."""
+    from recorders.mcap_reader import RecordingError, read_recording
+
+    out, specs, _ = swept
+    data = bytearray(specs[0].path.read_bytes()[:-5000])  # cut short: read front to back
+    data[data.index(b"gaps.run")] = 0xFF
+    folder = tmp_path / "d"
+    folder.mkdir()
+    (spec,) = plan([specs[0].config.env], [specs[0].config.algo], [specs[0].config.seed], SETTINGS, folder)
+    spec.path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=spec.path.name):
+        read_recording(spec.path)
+    assert sweep_module.existing(spec).state == "incomplete"
+
+
 def _independent_rows(folder: Path) -> dict:
     """(env, algo) -> final J per seed, straight from each record's /run/evaluation, decoded with
     mcap's own protobuf decoder (not this project's reader)."""
