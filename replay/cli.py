@@ -588,6 +588,9 @@ def _report(args: argparse.Namespace) -> int:
     except ReportError as e:
         print(f"gaps report: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # e.g. a file where the figures folder goes, a read-only folder, a full disk
+        print(f"gaps report: error: cannot write {e.filename or args.dir}: {e.strerror or e}", file=sys.stderr)
+        return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
         print(f"gaps report: left out {path}: {why}", file=sys.stderr)
     folder = Path(args.dir)

@@ -258,6 +258,23 @@ def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     assert "Incomplete run" in md and specs[4].path.name in md and "No recorded evaluation" in md
 
 
+@pytest.mark.parametrize("blocked", ["figures", "report.md", "figures/final-J.png"])
+def test_report_that_cannot_write_its_files_is_one_line_and_exit_2(swept, tmp_path, blocked):
+    """(a file where the figures folder goes, or a folder where a file goes, was a traceback)"""
+    out, specs, _ = swept
+    folder = tmp_path / "r"
+    folder.mkdir()
+    (folder / specs[0].path.name).write_bytes(specs[0].path.read_bytes())
+    if blocked == "figures":
+        (folder / "figures").write_text("not a folder")
+    else:
+        (folder / blocked).mkdir(parents=True)
+    done = cli("report", str(folder))
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.startswith("gaps report: error: ") and blocked.split("/")[0] in done.stderr
+
+
 def test_report_of_runs_without_an_evaluation(tmp_path):
     """A group whose records all lack /run/evaluation (cut short: a sweep still running) is
     reported with what it has; the final-J figure does not fail on it."""
