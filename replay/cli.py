@@ -593,6 +593,8 @@ def _report(args: argparse.Namespace) -> int:
         return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
         print(f"gaps report: left out {path}: {why}", file=sys.stderr)
+    for path, kept in result.duplicates:
+        print(f"gaps report: left out {path}: the same run (settings and seed) as {kept}", file=sys.stderr)
     folder = Path(args.dir)
     print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {folder / 'report.md'}, "
           f"{folder / 'report.csv'}, {folder / 'report.json'}, {len(result.figures)} figures in {folder / 'figures'}")

@@ -6,7 +6,10 @@ the mean over seeds of each run's **recorded evaluation** (`/run/evaluation`: th
 fresh episodes) with a 95% t-interval over seeds; the same for the batch-mean J of the last 10
 iterations; parameters, splits, iterations and wall time per run; on LQR the exact J of the best
 linear policy; with `paper=True`, the paper's Table 1 value and d beside each row. A record that
-cannot be read is named in the report and left out; the others are reported.
+cannot be read is named in the report and left out; the others are reported. Runs of one
+(env, algo) made with other settings (anything but the seed) are rows of their own, named by the
+settings that differ; a second record of the same run (settings and seed, e.g. a copy in a
+backup folder) is named and left out.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ STATE_RANGES_1D = {"lqr1d": (-5.0, 5.0), "minigolf": (0.0, 20.0)}  # where the s
 ENV_ORDER = ("lqr1d", "lqr2d", "minigolf", "swimmer", "halfcheetah", "ant")
 ALGO_COLORS = {"gaps": "tab:red", "gpomdp": "tab:blue"}
 CSV_COLUMNS = (
-    "env", "algo", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
+    "env", "algo", "settings", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
     "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
     "iterations_mean", "wall_time_mean_s", "eval_episodes", "J_star_exact", "paper_J", "paper_J_ci_low",
     "paper_J_ci_high", "paper_d",
@@ -149,6 +152,7 @@ class Report:
     incomplete: list[str]
     figures: list[str]
     paper: bool
+    duplicates: list[tuple[str, str]] = field(default_factory=list)  # (path, the record kept of that run)
 
 
 def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
@@ -161,18 +165,50 @@ def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
     return runs, unreadable
 
 
+def settings_of(r: RunRecord) -> dict:
+    """What decides a run's result but its seed (`threads` does not): runs that differ only in
+    their seed are one row."""
+    return {k: v for k, v in r.config.items() if k not in ("seed", "threads")}
+
+
+def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
+    """One record per run (settings and seed): of copies the one with the most iterations is kept,
+    then the one nearest the top of the folder."""
+    kept: dict[str, RunRecord] = {}
+    duplicates = []
+    for r in sorted(runs, key=lambda r: (-r.iterations, len(Path(r.path).parts), r.path)):
+        key = json.dumps({**settings_of(r), "seed": r.seed}, sort_keys=True)
+        if key in kept:
+            duplicates.append((r.path, kept[key].path))
+        else:
+            kept[key] = r
+    ids = {id(r) for r in kept.values()}
+    return [r for r in runs if id(r) in ids], sorted(duplicates)
+
+
+def _shown(value) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
 def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
-    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
+    groups: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
     for r in runs:
-        groups[(r.env, r.algo)].append(r)
+        groups[(r.env, r.algo, json.dumps(settings_of(r), sort_keys=True))].append(r)
+    labels = {}  # the settings that differ between the rows of one (env, algo)
+    for env, algo in {(e, a) for e, a, _ in groups}:
+        variants = [json.loads(k) for e, a, k in groups if (e, a) == (env, algo)]
+        differ = sorted(k for k in variants[0] if any(v.get(k) != variants[0].get(k) for v in variants))
+        for v in variants:
+            labels[(env, algo, json.dumps(v, sort_keys=True))] = ", ".join(f"{k}={_shown(v.get(k))}" for k in differ)
     order = {e: i for i, e in enumerate(ENV_ORDER)}
     rows = []
-    for (env, algo), group in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0])):
+    for key, group in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
+        env, algo, _ = key
         J, low, high = t_interval([r.final_J for r in group])
         L, L_low, L_high = t_interval([r.J_last10 for r in group])
         params, splits = [r.params for r in group], [r.splits for r in group]
         row = {
-            "env": env, "algo": algo, "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
+            "env": env, "algo": algo, "settings": labels[key], "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
             "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
             "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,
             "params_min": min(params), "params_max": max(params), "splits_min": min(splits), "splits_max": max(splits),
@@ -186,6 +222,7 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
             d, pj, (pl, ph) = PAPER_TABLE1[(env, algo)]
             row.update(paper_J=pj, paper_J_ci_low=pl, paper_J_ci_high=ph, paper_d=d)
         row["seed_list"] = sorted(r.seed for r in group)
+        row["records"] = sorted(r.path for r in group)
         rows.append(row)
     return rows
 
@@ -197,6 +234,7 @@ def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "
     if not folder.is_dir():
         raise ReportError(f"{folder} is not a directory")
     runs, unreadable = collect(folder)
+    runs, duplicates = distinct(runs)
     if not runs:
         why = f"; unreadable: {unreadable[0][0]}: {unreadable[0][1]}" if unreadable else ""
         raise ReportError(f"no readable GAPS record (*.mcap) under {folder}{why}")
@@ -204,7 +242,7 @@ def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "
     incomplete = [r.path for r in runs if not (r.complete and r.finished == "iterations"
                                                  and r.iterations == r.iterations_configured)]
     figures = draw_figures(folder, runs, rows, paper)
-    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper)
+    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates)
     _write_csv(folder / "report.csv", rows)
     _write_json(folder / "report.json", result, command_line)
     (folder / "report.md").write_text(markdown(result, command_line))
@@ -238,7 +276,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _write_json(path: Path, r: Report, command_line: str) -> None:
     doc = {"command_line": command_line, "paper_source": PAPER_SOURCE if r.paper else None,
            "rows": r.rows, "runs": [x.for_json() for x in r.runs],
-           "unreadable": [{"path": p, "why": w} for p, w in r.unreadable], "incomplete": r.incomplete,
+           "unreadable": [{"path": p, "why": w} for p, w in r.unreadable],
+           "duplicates": [{"path": p, "same_run_as": k} for p, k in r.duplicates], "incomplete": r.incomplete,
            "figures": r.figures}
     path.write_text(json.dumps(_clean(doc), indent=1, allow_nan=False))
 
@@ -263,8 +302,10 @@ def markdown(r: Report, command_line: str) -> str:
         f"over seeds of the batch-mean return of each run's last {LAST} iterations. d: parameters of the final "
         f"policy (mean, min-max over seeds).", "",
     ]
-    head = "| env | algo | seeds | final J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
-    sep = "|---|---|---|---|---|---|---|---|---|---|"
+    with_settings = any(row["settings"] for row in r.rows)
+    head = "| env | algo |" + (" settings |" if with_settings else "") + \
+        " seeds | final J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
+    sep = "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if with_settings else "")
     if r.paper:
         head += " paper J | paper 95% CI | paper d |"
         sep += "---|---|---|"
@@ -277,7 +318,8 @@ def markdown(r: Report, command_line: str) -> str:
              if row["params_min"] != row["params_max"] else str(row["params_min"]))
         splits = (f"{_fmt(row['splits_mean'], 3)} ({row['splits_min']}-{row['splits_max']})"
                   if row["splits_min"] != row["splits_max"] else str(row["splits_min"]))
-        line = (f"| {row['env']} | {row['algo']} | {row['seeds']} | {_fmt(row['J_mean'])} | "
+        line = (f"| {row['env']} | {row['algo']} |" + (f" {row['settings'] or '—'} |" if with_settings else "") +
+                f" {row['seeds']} | {_fmt(row['J_mean'])} | "
                 f"{_interval(row['J_ci_low'], row['J_ci_high'])} | {_fmt(row['J_last10_mean'])} | {d} | {splits} | "
                 f"{_fmt(row['iterations_mean'], 5)} | {_duration(row['wall_time_mean_s'])} |")
         if r.paper:
@@ -300,6 +342,8 @@ def markdown(r: Report, command_line: str) -> str:
     notes = []
     for path, why in r.unreadable:
         notes.append(f"- **Unreadable, left out:** `{path}`: {why}")
+    for path, kept in r.duplicates:
+        notes.append(f"- **Left out:** `{path}`: the same run (settings and seed) as `{kept}`")
     for path in r.incomplete:
         notes.append(f"- **Incomplete run** (cut short or not finished; reported with what it has): `{path}`")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
@@ -355,12 +399,18 @@ def _settings_line(r: RunRecord) -> str:
     return f"N={c['batch']}, H={c['horizon']}, gamma={c['gamma']}"
 
 
+def _row_runs(row: dict, runs: list[RunRecord]) -> list[RunRecord]:
+    paths = set(row["records"])
+    return [r for r in runs if r.path in paths]
+
+
 def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: list[dict]) -> str:
     from scipy.stats import t  # noqa: PLC0415
 
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
-    for algo in sorted({r.algo for r in group}):
-        runs = [r for r in group if r.algo == algo]
+    styles = defaultdict(lambda: iter(("-", "--", "-.", ":") * 8))  # rows of one algo: other settings
+    for row in (row for row in rows if row["env"] == env):
+        algo, runs = row["algo"], _row_runs(row, group)
         length = max(len(r.curve) for r in runs)
         curves = np.full((len(runs), length), np.nan)
         for i, r in enumerate(runs):
@@ -371,7 +421,9 @@ def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: lis
         x = np.arange(length)
         c = runs[0].config
         step = f"{c['optimizer']} {c['step_size']:g}"
-        ax.plot(x, mean, color=colour, lw=1.4, label=f"{algo} ({len(runs)} seeds; {step})")
+        settings = f", {row['settings']}" if row["settings"] else ""
+        ax.plot(x, mean, color=colour, lw=1.4, ls=next(styles[algo]),
+                label=f"{algo} ({len(runs)} seeds; {step}{settings})")
         if len(runs) > 1:
             with np.errstate(invalid="ignore", divide="ignore"):
                 sd = np.nanstd(curves, axis=0, ddof=1)
@@ -380,9 +432,8 @@ def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: lis
         for r in runs:  # expansions: a tick per split of every seed
             for k in r.split_iterations:
                 ax.axvline(k, color=colour, alpha=0.25, lw=0.6, ls=":")
-    best = next((row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None), None)
-    if best is not None:
-        ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")
+    for best in sorted({row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None}):
+        ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")  # (one per sigma, H, gamma)
     ax.set_xlabel("iteration")
     ax.set_ylabel("J: batch-mean discounted return")
     ax.set_title(f"{env}: learning curves, mean and 95% band over seeds ({_settings_line(group[0])}); "
@@ -455,22 +506,24 @@ def _final_partitions(plt, out: Path, env: str, runs: list[RunRecord]) -> str | 
 def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper: bool) -> str:
     envs = [e for e in ENV_ORDER if any(r["env"] == e for r in rows)] + sorted(
         {r["env"] for r in rows} - set(ENV_ORDER))
-    fig, axes = plt.subplots(1, len(envs), figsize=(2.6 * len(envs) + 0.5, 3.8), squeeze=False,
-                             constrained_layout=True)
+    widths = [max(2, sum(row["env"] == env for row in rows)) for env in envs]  # one column per row
+    fig, axes = plt.subplots(1, len(envs), figsize=(1.3 * sum(widths) + 0.5, 3.8), squeeze=False,
+                             constrained_layout=True, gridspec_kw={"width_ratios": widths})
     for ax, env in zip(axes.flat, envs):
-        algos = sorted({r.algo for r in runs if r.env == env})
-        for i, algo in enumerate(algos):
-            values = [r.final_J for r in runs if r.env == env and r.algo == algo and r.final_J is not None]
+        of_env = [row for row in rows if row["env"] == env]
+        for i, row in enumerate(of_env):
+            algo = row["algo"]
+            values = [r.final_J for r in _row_runs(row, runs) if r.final_J is not None]
             jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else np.zeros(len(values))
             ax.scatter(i + jitter, values, color=ALGO_COLORS.get(algo), s=18, zorder=3)
-            row = next(r for r in rows if r["env"] == env and r["algo"] == algo)
             if math.isfinite(row["J_mean"]):
                 ax.hlines(row["J_mean"], i - 0.25, i + 0.25, color="k", lw=1.2, zorder=4)
             if paper and row.get("paper_J") is not None:
                 ax.scatter([i + 0.3], [row["paper_J"]], marker="*", color="gray", s=60, zorder=3,
                            label="paper" if i == 0 else None)
-        ax.set_xticks(range(len(algos)), algos)
-        ax.set_xlim(-0.6, len(algos) - 0.4)
+        ax.set_xticks(range(len(of_env)), [row["algo"] + "".join(f"\n{x}" for x in row["settings"].split(", ") if x)
+                                           for row in of_env], fontsize=7 if any(row["settings"] for row in of_env) else None)
+        ax.set_xlim(-0.6, len(of_env) - 0.4)
         ax.set_title(env, fontsize=9)
         ax.grid(alpha=0.3, axis="y")
     axes.flat[0].set_ylabel("final J (recorded evaluation)")

@@ -238,6 +238,39 @@ def test_report_numbers_are_those_of_the_records(swept):
     assert "| lqr1d | gaps | 2 |" in md and "Paper values" in md and result.unreadable == []
 
 
+def test_report_keeps_runs_of_other_settings_apart_and_counts_a_copy_once(swept, tmp_path):
+    """Records of one (env, algo) made with other settings are other rows, named by the settings
+    that differ; a copy of a record (a backup folder) is named and left out. Both used to be
+    pooled into one row: a mean over different experiments, and a seed counted twice."""
+    out, specs, _ = swept
+    folder = tmp_path / "mixed"
+    (folder / "backup").mkdir(parents=True)
+    ours = [s for s in specs if s.config.env == "lqr1d" and s.config.algo == "gaps"]
+    for s in ours:
+        (folder / s.path.name).write_bytes(s.path.read_bytes())
+    (folder / "backup" / ours[0].path.name).write_bytes(ours[0].path.read_bytes())
+    other = Config(**{**ours[0].config.to_dict(), "seed": 7, "iterations": 12, "sigma": 0.5})
+    reference(other, folder / "lqr1d-gaps-seed7.mcap")
+    done = cli("report", str(folder))
+    assert done.returncode == 0, done.stderr
+    assert f"left out {folder / 'backup' / ours[0].path.name}: the same run" in done.stderr
+    table = {(r["env"], r["algo"], r["settings"]): r for r in csv.DictReader(open(folder / "report.csv"))}
+    assert set(table) == {("lqr1d", "gaps", "iterations=30, sigma=0.3162"), ("lqr1d", "gaps", "iterations=12, sigma=0.5")}
+    row = table[("lqr1d", "gaps", "iterations=30, sigma=0.3162")]
+    evaluations = []
+    for s in ours:
+        with open_run(s.path) as run:
+            evaluations.append(run.evaluation.J)
+    assert int(row["seeds"]) == 2 and float(row["J_mean"]) == pytest.approx(np.mean(evaluations), rel=1e-12)
+    single = table[("lqr1d", "gaps", "iterations=12, sigma=0.5")]
+    assert int(single["seeds"]) == 1 and float(single["iterations_mean"]) == 12
+    assert float(single["J_star_exact"]) != pytest.approx(float(row["J_star_exact"]))  # its own sigma
+    md = (folder / "report.md").read_text()
+    assert "| lqr1d | gaps | iterations=12, sigma=0.5 | 1 |" in md and "the same run (settings and seed) as" in md
+    doc = json.loads((folder / "report.json").read_text())
+    assert len(doc["runs"]) == 3 and doc["duplicates"][0]["path"].endswith(f"backup/{ours[0].path.name}")
+
+
 def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     out, specs, _ = swept
     folder = tmp_path / "mixed"
