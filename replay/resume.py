@@ -120,6 +120,8 @@ def _groups(path: Path, metadata: dict):
                     group.messages.append((topic, record.log_time, record.publish_time, record.data))
         except CRCValidationError:
             raise ResumeError(f"{path}: CRC check failed: the record is damaged, not just cut short") from None
+        except UnicodeDecodeError:  # (in a record outside the chunks, which no CRC covers)
+            raise ResumeError(f"{path}: a text field that is not UTF-8: the record is damaged, not just cut short") from None
         except (EndOfFile, RecordLengthLimitExceeded, InvalidMagic, McapError, ValueError, struct.error):
             pass  # cut short (a crash): every complete chunk before the cut was read
         except FormatError as e:

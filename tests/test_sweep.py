@@ -136,7 +136,7 @@ def _damaged_partial(spec, tmp_path: Path) -> bytes:
     return bytes(damaged)
 
 
-@pytest.mark.parametrize("what", ["foreign", "damaged", "diverged"])
+@pytest.mark.parametrize("what", ["foreign", "damaged", "damaged text", "diverged"])
 def test_a_record_that_cannot_be_continued_is_not_overwritten(what, tmp_path):
     """A foreign MCAP file, a damaged record, a diverged run at a run's path: the run fails with
     a line naming the file and --force, and the file stays as it was (they used to be replaced
@@ -149,6 +149,10 @@ def test_a_record_that_cannot_be_continued_is_not_overwritten(what, tmp_path):
         _foreign_mcap(spec.path)
     elif what == "damaged":
         spec.path.write_bytes(_damaged_partial(spec, tmp_path))
+    elif what == "damaged text":  # a flipped byte in the second metadata record (no CRC covers it), then a cut
+        data = bytearray(reference(spec.config, tmp_path / "full.mcap").read_bytes()[:-5000])
+        data[data.index(b"gaps.versions")] = 0xFF
+        spec.path.write_bytes(bytes(data))
     else:
         with pytest.raises(TrainingDiverged), np.errstate(all="ignore"):
             reference(spec.config, spec.path)
