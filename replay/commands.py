@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recorders.mcap_reader import RecordingError
+from recorders.mcap_reader import MAGIC, RecordingError
 from recorders.rerun_view import to_rerun
 
 from .calibrate import calibrate, plot_calibration
@@ -284,8 +284,24 @@ def cmd_evaluate(args) -> int:
     return 0 if ev.matches_record is not False else 1
 
 
+def refuse_a_record(target: Path, what: str) -> None:
+    """A table or a view is never written over a record, not even with --force: a mistyped output
+    name (RUN.mcap for RUN.csv) must not cost the run."""
+    if not target.is_file():  # (missing, a folder, a FIFO that open() would wait on: the writer says why)
+        return
+    try:
+        with open(target, "rb") as f:
+            is_record = f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return
+    if is_record:
+        raise FileExistsError(f"{target} is a record (MCAP); refusing to replace it with {what} "
+                              "(choose another file name)")
+
+
 def cmd_export(args) -> int:
     target = Path(args.csv or args.parquet)
+    refuse_a_record(target, "a table")
     if target.exists() and not args.force:
         raise FileExistsError(f"{target} exists; refusing to overwrite it (use --force)")
     with open_run(args.run) as run:
@@ -324,6 +340,8 @@ def cmd_to_rerun(args) -> int:
         if not color_by.isdigit():
             raise ValueError(f"--color-by must be 'norm' or an action component index; got {color_by!r}")
         color_by = int(color_by)
+    if args.out is not None:
+        refuse_a_record(Path(args.out), "a Rerun view")
     out = to_rerun(args.run, out=args.out, force=args.force, color_by=color_by)
     print(f"wrote {out}")
     return 0

@@ -465,3 +465,22 @@ def test_export_rows_are_the_live_iterations(recorded, tmp_path):
     nowhere = gaps_cli("replay", "export", str(path), "--csv", str(tmp_path / "no" / "such" / "it.csv"))
     assert nowhere.returncode == 2 and len(nowhere.stderr.strip().splitlines()) == 1, nowhere.stderr
     assert "error: :" not in nowhere.stderr and "Traceback" not in nowhere.stderr, nowhere.stderr
+
+
+@pytest.mark.parametrize("flag", ["--csv", "--parquet", "-o"])
+@pytest.mark.parametrize("onto", ["itself", "another record"])
+def test_an_export_or_view_never_replaces_a_record(recorded, tmp_path, flag, onto):
+    """`replay export RUN.mcap --csv RUN.mcap --force` (or to-rerun -o onto a record) replaced the
+    record with a table or a view: a mistyped output name cost the run."""
+    path, _ = recorded
+    source = tmp_path / "run.mcap"
+    source.write_bytes(path.read_bytes())
+    target = source if onto == "itself" else tmp_path / "other.mcap"
+    if onto != "itself":
+        target.write_bytes(path.read_bytes()[:-4000])  # a record (cut short, as a running one)
+    before = {p: p.read_bytes() for p in (source, target)}
+    command = ["to-rerun", str(source), "-o", str(target)] if flag == "-o" else ["export", str(source), flag, str(target)]
+    done = gaps_cli("replay", *command, "--force")
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "is a record" in done.stderr and "Traceback" not in done.stderr
+    assert {p: p.read_bytes() for p in (source, target)} == before
