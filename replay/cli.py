@@ -38,7 +38,7 @@ from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import ReportError, report
-from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_seeds, plan, sweep
+from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_out, parse_seeds, plan, sweep
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -119,6 +119,7 @@ def _add_sweep_parser(sub) -> None:
                    "(default: both)")
     p.add_argument("--seeds", default="5", metavar="SEEDS", help="a count (5: seeds 0-4), a range (3-7) or a list "
                    "(0,4,9) (default: 5)")
+    _add_no_seed_flag(p)
     p.add_argument("--out", required=True, metavar="DIR", help="directory of the records (created if missing); on a "
                    "Ray cluster, storage every node sees")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="K",
@@ -144,12 +145,24 @@ def _add_reproduce_parser(sub) -> None:
     p.add_argument("--envs", default=",".join(TABLE1_ENVS), metavar="ENVS",
                    help=f"a subset of the table's environments (default: all: {','.join(TABLE1_ENVS)})")
     p.add_argument("--seeds", default="5", metavar="SEEDS", help="a count, range or list (default: 5)")
+    _add_no_seed_flag(p)
     p.add_argument("--out", default="recordings/table1", metavar="DIR", help="default: recordings/table1")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="K", help="runs at once "
                    "(default: the number of cores)")
     p.add_argument("--executor", choices=EXECUTORS, default="local", help="local (default) or ray")
     p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (default: a local instance)")
     _add_sweep_recording_flags(p)
+
+
+def _add_no_seed_flag(p) -> None:
+    """--seed N would be read as an abbreviation of --seeds N (seeds 0..N-1); it is refused instead."""
+    p.add_argument("--seed", help=argparse.SUPPRESS)
+
+
+def _refuse_seed(args) -> None:
+    if args.seed is not None:
+        raise SweepError(f"--seed: a sweep takes --seeds (a count, a range 3-7 or a list 0,4,9); for seed {args.seed} "
+                         f"alone: --seeds {args.seed}-{args.seed}")
 
 
 def _add_sweep_recording_flags(p) -> None:
@@ -561,9 +574,10 @@ def _resume(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     try:
+        _refuse_seed(args)
         envs, algos = parse_list(args.env, "env"), parse_list(args.algo, "algo")
         seeds = parse_seeds(args.seeds)
-        out = Path(args.out)
+        out = parse_out(args.out)
         settings = {f.name: getattr(args, f.name) for f in fields(Config) if f.name not in ("env", "algo", "seed")}
         specs = plan(envs, algos, seeds, settings, out)
         options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
@@ -603,11 +617,12 @@ def _report(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     try:
+        _refuse_seed(args)
         envs = parse_list(args.envs, "envs")
         unknown = [e for e in envs if e not in TABLE1_ENVS]
         if unknown:
             raise SweepError(f"--envs: {', '.join(unknown)} not in Table 1 ({', '.join(TABLE1_ENVS)})")
-        out = Path(args.out)
+        out = parse_out(args.out)
         specs = plan(envs, ["gaps", "gpomdp"], parse_seeds(args.seeds), {}, out)
         options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
         result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,

@@ -68,6 +68,12 @@ def parse_list(text: str, what: str) -> list[str]:
     return list(dict.fromkeys(items))
 
 
+def parse_out(text: str) -> Path:
+    if not text.strip():  # (e.g. an unset shell variable: not the current folder)
+        raise SweepError(f"--out {text!r}: give the directory of the records, e.g. --out runs/lqr1d")
+    return Path(text)
+
+
 def parse_seeds(text: str) -> list[int]:
     """'5' -> 0..4, '3-7' -> 3..7, '0,4,9' -> those."""
     t = text.strip()

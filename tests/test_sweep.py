@@ -335,6 +335,12 @@ def test_report_of_runs_without_an_evaluation(tmp_path):
     ["report", "EMPTY"],
     ["report", "missing-dir"],
     ["reproduce", "table1", "--envs", "lqr3d"],
+    # (an empty --out, e.g. an unset shell variable, swept into the current folder)
+    ["sweep", "--env", "lqr1d", "--iterations", "2", "--out", ""],
+    ["reproduce", "table1", "--envs", "lqr1d", "--out", " "],
+    # (argparse read --seed 5 as an abbreviation of --seeds 5: seeds 0-4 instead of seed 5)
+    ["sweep", "--env", "lqr1d", "--seed", "5", "--iterations", "2", "--out", "D"],
+    ["reproduce", "table1", "--envs", "lqr1d", "--seed", "5", "--out", "D"],
 ])
 def test_bad_input_is_one_line_and_exit_2(args, tmp_path):
     (tmp_path / "EMPTY").mkdir()
@@ -342,6 +348,7 @@ def test_bad_input_is_one_line_and_exit_2(args, tmp_path):
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, done.stderr
     assert not (tmp_path / "D" / "sweep.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) in (["EMPTY"], ["D", "EMPTY"])  # nothing else written
 
 
 def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
