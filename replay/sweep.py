@@ -291,19 +291,26 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             outcome["error"] = f"the run ended: {finished}"
     except KeyboardInterrupt:
         outcome["status"] = "interrupted"
-        try:  # what the record holds now (it ended as an interrupted run)
-            with open_run(path) as run:
-                outcome.update(run_summary(run))
-        except (RecordingError, OSError):
-            pass
+        _recorded(path, outcome)  # (it ended as an interrupted run)
     except Exception as e:  # a failed run is reported; the sweep goes on with the others
         first = str(e).splitlines()[0] if str(e) else ""
         outcome["error"] = f"{type(e).__name__}: {first}"[:500]
         outcome["traceback"] = traceback.format_exc(limit=8)[-4000:]
+        if not isinstance(e, SweepError):  # (a record that ended early, e.g. diverged; not one left alone)
+            _recorded(path, outcome)
     finally:
         marker.unlink(missing_ok=True)
     outcome["worker_wall_s"] = time.monotonic() - t0
     return outcome
+
+
+def _recorded(path: Path, outcome: dict) -> None:
+    """Add what the record holds now to `outcome`, if it can be read."""
+    try:
+        with open_run(path) as run:
+            outcome.update(run_summary(run))
+    except (RecordingError, OSError, ValueError, IndexError):  # (as gaps report: a record it cannot read)
+        pass
 
 
 # -- executors ----------------------------------------------------------------------------------

@@ -494,3 +494,26 @@ def test_a_fresh_runs_summary_is_what_its_record_says(env, algo, tmp_path):
     assert {k: outcome[k] for k in recorded if k != "wall_time_s"} == {k: v for k, v in recorded.items() if k != "wall_time_s"}
     assert recorded["splits"] > 0 or algo == "gpomdp"
     assert abs(outcome["wall_time_s"] - recorded["wall_time_s"]) < 0.5
+
+
+@pytest.mark.parametrize("how", ["diverged", "interrupted"])
+def test_a_run_that_ended_early_says_what_its_record_holds(how, tmp_path):
+    """(a diverged run's status line had no iterations, parameters or splits: its record has them)"""
+    settings = {"iterations": 50, "eval_episodes": 30, "batch": 20}
+    if how == "diverged":
+        settings.update(step_size=1e6, optimizer="constant", batch=100)
+    (spec,) = plan(["lqr1d"], ["gpomdp"], [0], settings, tmp_path)
+    stop = None
+    if how == "interrupted":
+        import threading  # noqa: PLC0415
+
+        stop = threading.Event()
+        stop.set()  # the run stops after its first iteration
+    with np.errstate(all="ignore"):
+        outcome = sweep_module.run_one(spec.as_dict(), sweep_module.asdict(NO_RERUN), ["test"], stop=stop)
+    with open_run(spec.path) as run:
+        recorded = sweep_module.run_summary(run)
+        assert run.finished.reason == how and run.n_iterations >= 1
+    assert outcome["status"] == ("failed" if how == "diverged" else "interrupted")
+    assert {k: outcome.get(k) for k in recorded if k != "wall_time_s"} == \
+        {k: v for k, v in recorded.items() if k != "wall_time_s"}
