@@ -511,11 +511,12 @@ class SweepFile:
         self.earlier: list[dict] = []
         try:
             previous = json.loads(self.path.read_text())
-            self.earlier = [r for r in previous.get("runs", []) if isinstance(r, dict) and "name" in r]
-            history = previous.get("earlier_command_lines", []) + [previous.get("command_line", "")]
-            self.head["earlier_command_lines"] = [c for c in history if isinstance(c, str) and c]
-        except (OSError, ValueError, AttributeError):
-            pass  # none yet, or unreadable: this sweep starts it afresh
+            earlier = [r for r in previous.get("runs", []) if isinstance(r, dict) and isinstance(r.get("name"), str)]
+            history = previous.get("earlier_command_lines", [])
+            history = (history if isinstance(history, list) else []) + [previous.get("command_line", "")]
+            self.earlier, self.head["earlier_command_lines"] = earlier, [c for c in history if isinstance(c, str) and c]
+        except (OSError, ValueError, AttributeError, TypeError):
+            pass  # none yet, or unreadable (e.g. edited by hand): this sweep starts it afresh
 
     def write(self, runs: list[RunStatus]) -> None:
         mine = [r.as_dict() for r in runs]

@@ -351,6 +351,18 @@ def test_bad_input_is_one_line_and_exit_2(args, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) in (["EMPTY"], ["D", "EMPTY"])  # nothing else written
 
 
+@pytest.mark.parametrize("content", ['{"earlier_command_lines": "x"}', '{"runs": 5}', '{"runs": [{"name": []}]}',
+                                     '[1]', "not json"])
+def test_a_damaged_sweep_json_is_started_afresh(content, tmp_path):
+    """(valid JSON of other types than sweep.json's was a TypeError traceback)"""
+    (tmp_path / "sweep.json").write_text(content)
+    sweep_file = sweep_module.SweepFile(tmp_path, ["gaps", "sweep"], "local", 1, NO_RERUN)
+    (spec,) = plan(["lqr1d"], ["gaps"], [0], {"iterations": 2}, tmp_path)
+    sweep_file.write([sweep_module.RunStatus(spec)])
+    doc = json.loads((tmp_path / "sweep.json").read_text())
+    assert [r["name"] for r in doc["runs"]] == [spec.name] and doc["command_line"] == "gaps sweep"
+
+
 def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
     out = tmp_path / "int"
     args = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", "3", "--out", str(out), "--workers", "2",
