@@ -7,9 +7,9 @@ fresh episodes) with a 95% t-interval over seeds; the same for the batch-mean J 
 iterations; parameters, splits, iterations and wall time per run; on LQR the exact J of the best
 linear policy; with `paper=True`, the paper's Table 1 value and d beside each row. A record that
 cannot be read is named in the report and left out; the others are reported. Runs of one
-(env, algo) made with other settings (anything but the seed) are rows of their own, named by the
-settings that differ; a second record of the same run (settings and seed, e.g. a copy in a
-backup folder) is named and left out.
+(env, algo) made with other settings (anything but the seed, threads and eval_episodes) are rows
+of their own, named by the settings that differ; a second record of the same run (settings and
+seed, e.g. a copy in a backup folder) is named and left out.
 """
 
 from __future__ import annotations
@@ -166,9 +166,9 @@ def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
 
 
 def settings_of(r: RunRecord) -> dict:
-    """What decides a run's result but its seed (`threads` does not): runs that differ only in
-    their seed are one row."""
-    return {k: v for k, v in r.config.items() if k not in ("seed", "threads")}
+    """What decides a run's training but its seed (`threads` does not; `eval_episodes` only how
+    precisely its final J is measured, and a row lists those): runs that differ only there are one row."""
+    return {k: v for k, v in r.config.items() if k not in ("seed", "threads", "eval_episodes")}
 
 
 def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
