@@ -8,8 +8,9 @@ resolved config, status (`pending`, `running`, `done`, `failed` with the error l
 
 Running a sweep again is safe: a complete record with the same resolved config is skipped, an
 incomplete one (a crash, Ctrl-C, a preempted or killed worker) is continued exactly
-(`replay.resume`), and a record whose config differs is an error naming the file (`force`
-re-runs it). Every run goes through `run_one`, whichever the executor, so a sweep on a Ray
+(`replay.resume`), a record whose config differs is an error naming the file, and a file that
+cannot be continued (damaged, another program's, a diverged run) fails its run and is left as it
+is (`force` re-runs both). Every run goes through `run_one`, whichever the executor, so a sweep on a Ray
 cluster writes the same records as one on local processes.
 """
 
