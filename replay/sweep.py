@@ -527,9 +527,13 @@ class SweepFile:
                "counts": {s: sum(r.get("status") == s for r in every)
                           for s in ("done", "running", "pending", "failed", "interrupted")}}
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".sweep-", suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1, allow_nan=False, default=_json_default)
-        os.replace(tmp, self.path)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(doc, f, indent=1, allow_nan=False, default=_json_default)
+            os.replace(tmp, self.path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
 
 def _json_default(x):
@@ -702,7 +706,10 @@ def sweep(
             raise SweepError(f"the records would need about {need / 1e9:.1f} GB and {out} has {free / 1e9:.1f} GB free; "
                              "--record-batches searches keeps the samples only where a split search ran")
     sweep_file = SweepFile(out, command_line, executor, workers, options)
-    sweep_file.write(runs)
+    try:
+        sweep_file.write(runs)
+    except OSError as e:  # (before any run starts)
+        raise SweepError(f"cannot write {sweep_file.path}: {e.strerror or e}") from None
     progress = Progress(len(runs), len(runs) - len(todo), workers, stream, quiet)
     t0 = time.monotonic()
     interrupted = False

@@ -363,6 +363,16 @@ def test_a_damaged_sweep_json_is_started_afresh(content, tmp_path):
     assert [r["name"] for r in doc["runs"]] == [spec.name] and doc["command_line"] == "gaps sweep"
 
 
+def test_a_sweep_json_that_cannot_be_written_is_refused_before_any_run(tmp_path):
+    """(a folder named sweep.json was a traceback after the runs had been planned, and left a
+    .sweep-*.json behind)"""
+    (tmp_path / "sweep.json").mkdir()
+    (spec,) = plan(["lqr1d"], ["gaps"], [0], {"iterations": 2}, tmp_path)
+    with pytest.raises(SweepError, match="cannot write .*sweep.json"):
+        sweep([spec], tmp_path, workers=1, options=NO_RERUN, quiet=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.json"]
+
+
 def test_ctrl_c_stops_the_sweep_cleanly_and_running_it_again_finishes(tmp_path):
     out = tmp_path / "int"
     args = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", "3", "--out", str(out), "--workers", "2",
