@@ -1,6 +1,6 @@
 """A report of many runs computed only from their records: no training, no simulation.
 
-`report(folder)` reads every `*.mcap` under `folder` and writes `report.md`, `report.csv`,
+`report(folder)` reads every `*.mcap` under `folder` (but hidden ones) and writes `report.md`, `report.csv`,
 `report.json` and `figures/*.png` there. Per (env, algo): the number of seeds; the final J as
 the mean over seeds of each run's **recorded evaluation** (`/run/evaluation`: the final policy on
 fresh episodes) with a 95% t-interval over seeds; the same for the batch-mean J of the last 10
@@ -158,6 +158,8 @@ class Report:
 def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
     runs, unreadable = [], []
     for path in sorted(folder.rglob("*.mcap")):
+        if any(part.startswith(".") for part in path.relative_to(folder).parts):
+            continue  # hidden: e.g. a sweep's size probe (.estimate-ENV-ALGO.mcap) left by kill -9
         try:
             runs.append(read_run(path))
         except (RecordingError, ValueError, IndexError, OSError) as e:

@@ -275,6 +275,20 @@ def test_report_keeps_runs_of_other_settings_apart_and_counts_a_copy_once(swept,
     assert len(doc["runs"]) == 3 and doc["duplicates"][0]["path"].endswith(f"backup/{ours[0].path.name}")
 
 
+def test_report_leaves_out_hidden_files(swept, tmp_path):
+    """A sweep killed (-9) while it measured the record size leaves its probe .estimate-ENV-ALGO.mcap
+    (a 2-iteration record): the report read it as a run."""
+    out, specs, _ = swept
+    folder = tmp_path / "r"
+    (folder / ".hidden").mkdir(parents=True)
+    (folder / specs[0].path.name).write_bytes(specs[0].path.read_bytes())
+    probe = Config(**{**specs[0].config.to_dict(), "iterations": 2, "eval_episodes": 0, "seed": 5})
+    reference(probe, folder / f".estimate-{probe.env}-{probe.algo}.mcap")
+    reference(probe, folder / ".hidden" / "x.mcap")
+    result = report(folder)
+    assert [Path(r.path).name for r in result.runs] == [specs[0].path.name] and len(result.rows) == 1
+
+
 def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     out, specs, _ = swept
     folder = tmp_path / "mixed"
