@@ -393,6 +393,12 @@ def draw_figures(folder: Path, runs: list[RunRecord], rows: list[dict], paper: b
         if partition:
             written.append(partition)
     written.append(_final_J_dots(plt, out, rows, runs, paper))
+    # A figure of an earlier report whose runs are gone would sit beside the new ones as if
+    # current: the report's own figures that were not drawn now are removed (nothing else is).
+    now = {Path(w).name for w in written}
+    for stale in [*out.glob("learning-*.png"), *out.glob("partitions-*.png"), out / "final-J.png"]:
+        if stale.name not in now and stale.is_file():
+            stale.unlink()
     return [str(Path("figures") / Path(w).name) for w in written]
 
 

@@ -289,6 +289,27 @@ def test_report_leaves_out_hidden_files(swept, tmp_path):
     assert [Path(r.path).name for r in result.runs] == [specs[0].path.name] and len(result.rows) == 1
 
 
+def test_a_figure_whose_runs_are_gone_is_removed_and_nothing_else(swept, tmp_path):
+    """Reporting again after an environment's records left the folder: its learning-curve and
+    partition figures went on sitting beside the new ones, and a copy of figures/ (as
+    docs/results takes) showed them. Files the report did not make stay."""
+    out, specs, _ = swept
+    folder = tmp_path / "r"
+    folder.mkdir()
+    for s in specs:
+        (folder / s.path.name).write_bytes(s.path.read_bytes())
+    first = report(folder)
+    assert "figures/learning-minigolf.png" in first.figures and (folder / "figures/learning-minigolf.png").exists()
+    (folder / "figures" / "mine.png").write_bytes(b"not the report's")
+    for s in specs:
+        if s.config.env == "minigolf":
+            (folder / s.path.name).unlink()
+    second = report(folder)
+    names = sorted(p.name for p in (folder / "figures").iterdir())
+    assert names == sorted([Path(f).name for f in second.figures] + ["mine.png"])
+    assert not any("minigolf" in n for n in names)
+
+
 def test_report_names_a_corrupt_record_and_goes_on(swept, tmp_path):
     out, specs, _ = swept
     folder = tmp_path / "mixed"
