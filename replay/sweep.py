@@ -466,6 +466,8 @@ class RayExecutor:
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
     """Ray waits minutes for an address that does not answer; ask it first, briefly."""
     host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SweepError(f"--ray-address must be HOST:PORT (e.g. 127.0.0.1:6379) or auto; got {address!r}")
     try:
         with socket.create_connection((host, int(port)), timeout=timeout):
             pass

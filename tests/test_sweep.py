@@ -366,6 +366,8 @@ def test_report_of_runs_without_an_evaluation(tmp_path):
     ["sweep", "--env", "lqr1d", "--workers", "0", "--out", "D"],
     ["sweep", "--env", "lqr1d", "--out", "/proc/forbidden"],
     ["sweep", "--env", "lqr1d", "--executor", "ray", "--ray-address", "127.0.0.1:9", "--out", "D"],
+    # (a malformed address was refused with Python's "invalid literal for int()")
+    ["sweep", "--env", "lqr1d", "--executor", "ray", "--ray-address", "nonsense", "--out", "D"],
     ["sweep", "--env", "lqr1d", "--iterations", "0", "--out", "D"],
     ["report", "EMPTY"],
     ["report", "missing-dir"],
@@ -382,6 +384,7 @@ def test_bad_input_is_one_line_and_exit_2(args, tmp_path):
     done = cli(*args, cwd=tmp_path)
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert "invalid literal" not in done.stderr, done.stderr
     assert not (tmp_path / "D" / "sweep.json").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) in (["EMPTY"], ["D", "EMPTY"])  # nothing else written
 
