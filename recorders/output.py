@@ -140,6 +140,8 @@ class OutputFile:
         check_name(path)
         if force:
             return cls.replace(path, missing_ok=True)
+        if os.path.isdir(path):  # (--force cannot help: a folder is never replaced)
+            raise OutputExists(f"{path} is a directory; give a file name")
         if os.path.lexists(path):
             raise OutputExists(f"{path} exists; refusing to overwrite it (use --force)")
         return cls(path, None)

@@ -273,6 +273,10 @@ def test_refusals(references, tmp_path):
         with pytest.raises(ResumeError, match=f"^{locked} is being written by another process"):
             prepare_resume(locked, out=tmp_path / "new.mcap")
         assert not (tmp_path / "new.mcap").exists()
+    # --out onto a folder: said so (it said "use --force", which cannot replace a folder).
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(ResumeError, match="is a directory; give a file name"):
+        prepare_resume(cut_copy(full, chunk_ends(full)[20], tmp_path / "cut.mcap"), out=tmp_path / "folder")
     # A diverged run is not continued.
     diverged = tmp_path / "diverged.mcap"
     rec = McapRecorder(diverged, command_line=["test"])
