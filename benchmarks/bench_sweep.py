@@ -4,7 +4,8 @@
 
 Targets (issue: reproduce Table 1):
 1. 8 lqr1d GAPS runs of 1000 iterations with 2 workers: wall time <= 0.6 x the same 8 runs one
-   after the other in one process (2 cores);
+   after the other in one process (2 cores), three times; beside it the anchor of the same runs
+   in two bare processes with no sweep machinery (what the two cores give);
 2. executor overhead per run (local): <= 0.3 s — measured as (wall time of a sweep of 1-iteration
    runs on 1 worker - the time of those trainings alone) / runs;
 3. Ray start-up (a local instance, and a two-node simulated cluster), reported apart;
@@ -15,6 +16,7 @@ Records go to a temporary folder, without .rrd views (as `--no-rerun`).
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import statistics
 import tempfile
@@ -23,7 +25,7 @@ from pathlib import Path
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # bind 127.0.0.1
 
-from gaps import Config, train  # noqa: E402
+from gaps import train  # noqa: E402
 from recorders.mcap_recorder import McapRecorder  # noqa: E402
 from replay.report import report  # noqa: E402
 from replay.sweep import RecordOptions, plan, sweep  # noqa: E402
@@ -40,23 +42,13 @@ def serial(specs, folder: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _bare_half(names: list[str], configs: list[dict], folder: str) -> None:
-    for name, config in zip(names, configs):
-        rec = McapRecorder(Path(folder) / name, command_line=["bench"])
-        train(Config.from_dict(config), rec)
-        rec.close()
-
-
 def two_bare_processes(specs, folder: Path) -> float:
     """The same runs split over two plain processes started at once (spawned, as the sweep's
     workers are): the anchor of what two cores give without any sweep machinery."""
-    import multiprocessing  # noqa: PLC0415
-
     ctx = multiprocessing.get_context("spawn")
     halves = [specs[0::2], specs[1::2]]
     t0 = time.perf_counter()
-    procs = [ctx.Process(target=_bare_half, args=([s.path.name for s in h], [s.config.to_dict() for s in h], str(folder)))
-             for h in halves]
+    procs = [ctx.Process(target=serial, args=(half, folder)) for half in halves]
     for p in procs:
         p.start()
     for p in procs:

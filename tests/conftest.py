@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
+
+from gaps import ListRecorder, train
+from gaps.events import Tee
+from recorders.mcap_reader import RecordingError, read_recording
+from recorders.mcap_recorder import McapRecorder
 
 WALL_CLOCK = "/run/wall_clock"
 
@@ -59,3 +66,29 @@ def assert_identical(path, reference) -> None:
         assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
         for i, (a, b) in enumerate(zip(got[topic], want[topic])):
             assert a == b, f"{topic} message {i} differs"
+
+
+def record_run(config, path) -> ListRecorder:
+    """Train `config` into the record `path`; returns the live events beside it."""
+    live = ListRecorder()
+    rec = McapRecorder(path, command_line=["test"])
+    try:
+        train(config, Tee(live, rec))
+    finally:
+        rec.close()
+    return live
+
+
+def wait_for_iterations(path: Path, n: int, timeout: float = 60.0) -> int:
+    """Poll the record another process is writing until it reads `n` complete iterations."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and path.stat().st_size > 0:
+            try:
+                done = len(read_recording(path).iterations)
+            except RecordingError:
+                done = 0
+            if done >= n:
+                return done
+        time.sleep(0.05)
+    raise AssertionError(f"fewer than {n} iterations in {path} after {timeout} s")

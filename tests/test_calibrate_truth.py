@@ -16,16 +16,15 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import record_run
 
 import replay
-from gaps import Config, ListRecorder, train
+from gaps import Config, train
 from gaps.envs import make_env
-from gaps.events import Tee
 from gaps.lqr_exact import expected_return_grad_offset
 from gaps.split_test import SplitTestSettings, decide
 from recorders.mcap_recorder import McapRecorder
@@ -165,10 +164,7 @@ def retry_record(tmp_path_factory):
     path = tmp_path_factory.mktemp("cal") / "run.mcap"
     config = Config(env="lqr1d", algo="gaps", iterations=200, optimizer="adam", step_size=0.01, max_splits=3,
                     expansion_retries=20, seed=3, eval_episodes=200)
-    live = ListRecorder()
-    rec = McapRecorder(path, command_line=["test"])
-    train(config, Tee(live, rec))
-    rec.close()
+    record_run(config, path)
     return path
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import lz4.frame
 import zstandard
-from conftest import assert_same
+from conftest import assert_same, wait_for_iterations
 from mcap.reader import SeekingReader
 from mcap.records import Chunk, Header, Message
 from mcap.stream_reader import StreamReader
@@ -70,18 +70,6 @@ def exit_code(argv: list[str]) -> int:
     except SystemExit as e:
         return e.code
 
-
-def wait_for_iterations(path: Path, n: int, timeout: float = 60.0) -> int:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            done = len(read_recording(path).iterations)
-        except RecordingError:
-            done = 0
-        if done >= n:
-            return done
-        time.sleep(0.05)
-    raise AssertionError(f"fewer than {n} iterations in {path} after {timeout} s")
 
 
 def summary_agrees_with_the_file(path: Path) -> int:

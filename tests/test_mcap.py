@@ -7,13 +7,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
-from conftest import assert_same
+from conftest import assert_same, wait_for_iterations
 
 from gaps import Config, ListRecorder, train
 from gaps.events import IterationDone, RunFinished, SplitApplied, SplitSearched, Tee
@@ -181,25 +180,12 @@ def _start_long_run(out: Path) -> subprocess.Popen:
     )
 
 
-def _wait_for_iterations(path: Path, n: int, timeout: float = 60.0) -> int:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.exists() and path.stat().st_size > 0:
-            try:
-                done = len(read_recording(path).iterations)
-            except RecordingError:
-                done = 0
-            if done >= n:
-                return done
-        time.sleep(0.05)
-    raise AssertionError(f"fewer than {n} iterations after {timeout} s")
-
 
 def test_sigkill_leaves_every_completed_iteration_readable(tmp_path):
     out = tmp_path / "killed.mcap"
     proc = _start_long_run(out)
     try:
-        seen = _wait_for_iterations(out, 30)
+        seen = wait_for_iterations(out, 30)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -219,7 +205,7 @@ def test_ctrl_c_finishes_the_file(tmp_path):
     out = tmp_path / "interrupted.mcap"
     proc = _start_long_run(out)
     try:
-        _wait_for_iterations(out, 10)
+        wait_for_iterations(out, 10)
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
     finally:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import record_run
 
-from gaps import Config, ListRecorder, train
-from gaps.events import IterationDone, SplitSearched, Tee
-from recorders.mcap_recorder import McapRecorder
+from gaps import Config
+from gaps.events import IterationDone, SplitSearched
 from replay.recheck import recheck
 from replay.run import open_run
 
@@ -20,10 +20,7 @@ def test_short_gaps_run_records_and_replays(env, tmp_path):
     cfg = Config(env=env, algo="gaps", iterations=6, batch=12, horizon=15, convergence_window=2,
                  max_epoch_iterations=2, expansion_retries=10, alpha=0.5, min_angles=2, threads=1, seed=0, **steps)
     path = tmp_path / f"{env}.mcap"
-    live = ListRecorder()
-    rec = McapRecorder(path, command_line=["test"])
-    train(cfg, Tee(live, rec))
-    rec.close()
+    live = record_run(cfg, path)
     run = open_run(path)
     assert run.complete and run.n_iterations == 6
     assert live.of(SplitSearched), "no search happened: the test would not cover replay of searches"

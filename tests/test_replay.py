@@ -11,13 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import record_run
 from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
-from gaps import Config, ListRecorder, train
+from gaps import Config, train
 import replay
 from gaps.envs import make_env
-from gaps.events import IterationDone, RunEvaluated, RunStarted, SplitApplied, SplitSearched, Tee
+from gaps.events import IterationDone, RunEvaluated, RunStarted, SplitApplied, SplitSearched
 from gaps.rollout import rollout
 from gaps.policies import GaussianMean, PiecewisePolicy
 from recorders.mcap_reader import RecordingError
@@ -46,11 +47,7 @@ def write(path, events) -> None:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("replay") / "many.mcap"
-    live = ListRecorder()
-    rec = McapRecorder(path, command_line=["test"])
-    train(MANY_SPLITS, Tee(live, rec))
-    rec.close()
-    return path, live
+    return path, record_run(MANY_SPLITS, path)
 
 
 def test_recheck_reproduces_every_decision_exactly(recorded):

@@ -12,9 +12,10 @@ import math
 
 import numpy as np
 import pytest
+from conftest import record_run
 
 import replay
-from gaps import Config, ListRecorder, train
+from gaps import Config
 from gaps.events import SplitSearched
 from gaps.split_test import (
     SplitTestSettings,
@@ -24,8 +25,6 @@ from gaps.split_test import (
     inner_product_test,
     split_test,
 )
-from recorders.mcap_recorder import McapRecorder
-from gaps.events import Tee
 
 
 def _rng(*key: int) -> np.random.Generator:
@@ -256,11 +255,7 @@ IP_HOLM = Config(env="lqr1d", algo="gaps", iterations=150, batch=300, optimizer=
 @pytest.fixture(scope="module")
 def ip_record(tmp_path_factory):
     path = tmp_path_factory.mktemp("ip") / "ip.mcap"
-    live = ListRecorder()
-    rec = McapRecorder(path, command_line=["test"])
-    train(IP_HOLM, Tee(live, rec))
-    rec.close()
-    return path, live
+    return path, record_run(IP_HOLM, path)
 
 
 def test_inner_product_training_records_and_rechecks(ip_record):
