@@ -39,6 +39,7 @@ from gaps.events import Event, IterationDone, RunEvaluated, RunFinished, RunStar
 from . import codec
 from .mcap_writer import ChunkWriter
 from .output import OutputExists, OutputFile
+from .platform_info import describe as describe_platform
 from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time
 
 RECORD_DTYPES = {"float64": "<f8", "float32": "<f4"}
@@ -246,6 +247,7 @@ class McapRecorder:
         self._seed = seed
         self._writer.add_metadata("gaps.run", run)
         self._writer.add_metadata("gaps.versions", package_versions())
+        self._writer.add_metadata("gaps.platform", describe_platform())  # where the numbers were computed
 
     def _iteration_done(self, e: IterationDone) -> None:
         keep_batch = self.record_batches == "all" or (self.record_batches == "searches" and self._searched)

@@ -9,6 +9,7 @@ See docs/replay.md.
 """
 
 from . import _startup  # noqa: F401 - first: a Ctrl-C during the command's start-up prints no traceback
+import gaps  # noqa: F401, E402 - before numpy loads: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 from .diff import diff
 from .evaluation import PolicyEvaluation, evaluate
 from .recheck import recheck

@@ -35,6 +35,7 @@ from recorders.rerun_view import to_rerun, view
 from ._startup import is_gaps_command
 from .calibrate import NULLS
 from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
+from .rounding import ULP_BOUND
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import ReportError, report
@@ -271,8 +272,12 @@ def _add_replay_parser(sub) -> None:
                 "theta}]} (null bounds are unbounded) or {iteration, sigma, K}")
     p.add_argument("run", metavar="RUN.mcap")
     which(p)
-    p = command("recheck", "re-run every recorded split decision on its stored batch; exit 0 iff all reproduce exactly")
+    p = command("recheck", "re-run every recorded split decision on its stored batch; decisions (valid candidates, "
+                "the chosen one and its threshold, found or not, the partition, policy parameters) are compared "
+                "exactly, computed values (gradients, statistics, p-values) in ulps; exit 0 iff every decision "
+                f"reproduces and every value is within {ULP_BOUND:.0f} ulps (docs/reproducibility.md)")
     p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("--exact", action="store_true", help="exit 0 only if every recorded number reproduces bit for bit")
     p = command("whatif", "re-run one recorded split search with other settings")
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("--search", type=int, required=True, metavar="N",
@@ -338,9 +343,15 @@ def _add_replay_parser(sub) -> None:
     g.add_argument("--csv", metavar="FILE", help="write CSV")
     g.add_argument("--parquet", metavar="FILE", help="write Parquet (pyarrow)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
-    p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
+    p = command("diff", "compare two recordings message by message: identical (but for the wall clock), equal up "
+                "to rounding (every decision identical, computed values within some ulps: another CPU's last bits), "
+                "or different; names the first differing field, both values and the size of the difference. Exit 0 "
+                "if identical (or within --tolerance), 1 if not")
     p.add_argument("a", metavar="A.mcap")
     p.add_argument("b", metavar="B.mcap")
+    p.add_argument("--tolerance", type=float, metavar="ULPS", help="exit 0 also when every decision is identical and "
+                   f"every computed value is within ULPS ulps (the documented bound: {ULP_BOUND:.0f}; "
+                   "docs/reproducibility.md)")
 
 
 class StopNow(KeyboardInterrupt):

@@ -11,12 +11,17 @@ from pathlib import Path
 import numpy as np
 
 from recorders.mcap_reader import MAGIC, RecordingError
+from recorders.platform_info import as_json as platform_json
+from recorders.platform_info import compare as compare_platforms
+from recorders.platform_info import describe as describe_platform
+from recorders.platform_info import summary as platform_summary
 from recorders.rerun_view import to_rerun
 
 from .calibrate import calibrate, plot_calibration
 from .diff import diff
 from .evaluation import evaluate
 from .recheck import recheck
+from .rounding import ULP_BOUND
 from .run import open_run
 from .truth import truth
 from .whatif import plot_whatif, whatif
@@ -59,6 +64,9 @@ def info_dict(run) -> dict:
         "finished": run.finished.reason if run.finished else None,
         "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
         "git_commit": run.metadata.get("gaps.run", {}).get("git_commit", ""),
+        "platform": platform_json(run.platform),
+        "platforms": [{"from_iteration": start, "numerics": p.get("numerics"), "summary": platform_summary(p) if p else None}
+                      for start, p in run.platforms] if len(run.platforms) > 1 else None,
     }
 
 
@@ -89,6 +97,16 @@ def cmd_info(args) -> int:
           f"(list them: gaps replay searches {d['path']})")
     state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
+    if run.platform:
+        print(f"  platform: {platform_summary(run.platform)}")
+        print(f"  numerics: {run.platform.get('numerics', '?')}")
+        here = compare_platforms(run.platform, describe_platform(), "it")
+        if here.same_numerics is False:
+            print(f"  here: {here.sentence}")
+    else:
+        print("  platform: not named (a record made before records named their platform)")
+    for start, p in (run.platforms if len(run.platforms) > 1 else []):
+        print(f"  from iteration {start}: {platform_summary(p) if p else 'platform not named'}")
     return 0
 
 
@@ -115,27 +133,49 @@ def cmd_policy(args) -> int:
 def cmd_recheck(args) -> int:
     with open_run(args.run) as run:
         report = recheck(run)
+    exact = getattr(args, "exact", False)
+    ok = report.exact if exact else report.ok
     if args.json:
-        _print_json(report.as_dict())
+        _print_json({**report.as_dict(), "ok": ok, "mode": "exact" if exact else "ulps"})
+        return 0 if ok else 1
+    rounding = report.rounding
+    if report.exact:
+        verdict = "every recorded decision and value reproduces exactly"
+    elif report.ok:
+        verdict = "every recorded decision reproduces exactly; values equal up to rounding"
     else:
-        verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
-        if report.ok and report.unverifiable:
-            verdict = (f"every decision with samples reproduces exactly; {len(report.unverifiable)} attempts were "
-                       "recorded without their samples and could not be re-derived")
-        print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
-              f"{report.expansions} expansions: {verdict}")
-        print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
-        print(f"  convention: {report.convention}")
-        if report.rederived < report.iterations:
-            print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
-                  "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")
-        if report.note:
-            print(f"  note: {report.note}")
-        for d in report.differences[:50]:
-            print(f"  iteration {d.iteration}: {d.what}: {d.detail}")
-        if len(report.differences) > 50:
-            print(f"  ... and {len(report.differences) - 50} more (use --json)")
-    return 0 if report.ok else 1
+        n = len(rounding.decisions)
+        verdict = f"{_count(n, 'decision')} differ{'s' if n == 1 else ''}" if n else "values differ beyond rounding"
+    if report.unverifiable and (report.ok or report.exact):
+        verdict += (f"; {_count(len(report.unverifiable), 'attempt')} recorded without samples could not be "
+                    "re-derived")
+    print(f"{report.path}: {_count(report.iterations, 'iteration')}, {_count(report.attempts, 'expansion attempt')}, "
+          f"{_count(report.searches, 'split search', 'split searches')}, {_count(report.expansions, 'expansion')}: "
+          f"{verdict}")
+    print(f"  {rounding.sentence(report.ulp_bound)}")
+    if exact and not report.exact:
+        print("  --exact: not bit for bit")
+    print(f"  platform: {report.platform}")
+    print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+    print(f"  convention: {report.convention}")
+    if report.rederived < report.iterations:
+        print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
+              "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")
+    if report.note:
+        print(f"  note: {report.note}")
+    shown = rounding.decisions + ([d for d in rounding.values if d.ulps > report.ulp_bound] if not exact
+                                  else rounding.values)
+    if shown:
+        print("  differences (recorded vs recomputed):")
+    for d in shown[:50]:
+        print(f"    {d.kind}: {d.line()}")
+    if len(shown) > 50:
+        print(f"  ... and {len(shown) - 50} more (use --json)")
+    return 0 if ok else 1
+
+
+def _count(n: int, singular: str, plural: str | None = None) -> str:
+    return f"{n} {singular if n == 1 else (plural or singular + 's')}"
 
 
 def searches_list(run) -> list[dict]:
@@ -319,19 +359,33 @@ def cmd_export(args) -> int:
 
 def cmd_diff(args) -> int:
     result = diff(args.a, args.b)
+    tolerance = getattr(args, "tolerance", None)
+    ok = result.identical if tolerance is None else result.within(tolerance)
     if args.json:
-        _print_json(result.as_dict())
-    elif result.identical:
+        _print_json({**result.as_dict(), "ok": ok, "tolerance_ulps": tolerance})
+        return 0 if ok else 1
+    where = ("the run's start" if result.iteration is not None and result.iteration < 0
+             else f"iteration {result.iteration}")
+    if result.identical:
         print("identical (every message but the wall clock)")
+    elif not result.config_differences and not result.rounding.decisions:
+        bound = ULP_BOUND if tolerance is None else tolerance
+        verdict = "equal up to rounding" if result.rounding.within(bound) else "different beyond rounding"
+        print(f"{verdict}: {result.rounding.sentence(bound)}")
+        print(f"  first at {where}, topic {result.topic}: {result.detail}")
+        if tolerance is None and result.equal_up_to_rounding:
+            print(f"  (not bit for bit: exit 1; --tolerance {ULP_BOUND:.0f} accepts values within that many ulps)")
     else:
-        where = "the run's start" if result.iteration is not None and result.iteration < 0 else f"iteration {result.iteration}"
         print(f"different: first at {where}, topic {result.topic}: {result.detail}")
+        if result.rounding.decisions or result.rounding.values:
+            print(f"  {result.rounding.sentence(ULP_BOUND if tolerance is None else tolerance)}")
         for key, (x, y) in (result.config_differences or {}).items():
             print(f"  setting {key}: {x!r} vs {y!r}")
-    if not args.json:
-        for key, (x, y) in (result.neutral_differences or {}).items():
-            print(f"  setting {key}: {x!r} vs {y!r} (cannot change results: not a difference)")
-    return 0 if result.identical else 1
+    for key, (x, y) in (result.neutral_differences or {}).items():
+        print(f"  setting {key}: {x!r} vs {y!r} (cannot change results: not a difference)")
+    if result.platform:
+        print(f"  platform: {result.platform}")
+    return 0 if ok else 1
 
 
 def cmd_to_rerun(args) -> int:

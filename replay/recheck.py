@@ -16,7 +16,7 @@ for them, the recomputation uses it, and the report says which convention the re
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,17 +26,14 @@ from gaps.optim import make_optimizer, scheduled_step
 from gaps.split_search import candidate_gradients, region_steps
 from gaps.train import expand
 
+from recorders.platform_info import compare as compare_platforms
+from recorders.platform_info import describe as describe_platform
+
+from .rounding import ULP_BOUND, Discrepancy, RoundingSummary, compare_values
 from .run import Recomputed, Run, recompute
 
 
-@dataclass
-class Difference:
-    iteration: int
-    what: str
-    detail: str
-
-    def as_dict(self) -> dict:
-        return {"iteration": self.iteration, "what": self.what, "detail": self.detail}
+Difference = Discrepancy  # the name callers used before values and decisions were told apart
 
 
 @dataclass
@@ -51,53 +48,45 @@ class RecheckReport:
     lemma_max_relative_error: float = 0.0
     convention: str = ""  # the record's numerical conventions (zero rule, baseline form), see gaps.split_test
     note: str = ""
-    differences: list[Difference] = field(default_factory=list)
+    platform: str = ""  # what the record's platform means for exactness here (recorders.platform_info.compare)
+    same_numerics: bool | None = None  # the record's numerical paths are this process's (None: not named)
+    ulp_bound: float = ULP_BOUND
+    differences: list[Discrepancy] = field(default_factory=list)  # decisions and values, in record order
+
+    @property
+    def rounding(self) -> RoundingSummary:
+        return RoundingSummary.of(self.differences)
+
+    @property
+    def exact(self) -> bool:
+        """Every decision and every recorded number reproduces bit for bit."""
+        return not self.differences
 
     @property
     def ok(self) -> bool:
-        return not self.differences
+        """Every decision reproduces exactly and every value within `ulp_bound` ulps."""
+        return self.rounding.within(self.ulp_bound)
 
     def as_dict(self) -> dict:
         return {
-            "path": self.path, "ok": self.ok, "iterations": self.iterations, "rederived_from_samples": self.rederived,
-            "attempts_without_samples": self.unverifiable,
+            "path": self.path, "ok": self.ok, "exact": self.exact, "iterations": self.iterations,
+            "rederived_from_samples": self.rederived, "attempts_without_samples": self.unverifiable,
             "searches": self.searches, "attempts": self.attempts,
             "expansions": self.expansions, "lemma_max_relative_error": self.lemma_max_relative_error,
-            "convention": self.convention, "note": self.note, "differences": [d.as_dict() for d in self.differences],
+            "convention": self.convention, "note": self.note, "platform": self.platform,
+            "same_numerics": self.same_numerics, "summary": self.rounding.sentence(self.ulp_bound),
+            **self.rounding.as_dict(self.ulp_bound),
+            "differences": [d.as_dict() for d in self.differences],
         }
 
 
 LEMMA_TOLERANCE = 1e-10
 
 
-def _compare(a, b, path: str, out: list[str]) -> None:
-    """Append a description of every difference between recorded `a` and recomputed `b`.
+def _compare(a, b, path: str, out: list[Discrepancy], iteration: int, what: str, kind: str | None = None) -> None:
+    """Append every difference between recorded `a` and recomputed `b` (`replay.rounding`).
     A recorded None is a statistic the record's format did not have yet: not compared."""
-    if a is None and b is not None:
-        return
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        a, b = np.asarray(a), np.asarray(b)
-        if a.shape != b.shape:
-            out.append(f"{path}: shape {a.shape} recorded, {b.shape} recomputed")
-        elif not np.array_equal(a, b, equal_nan=a.dtype.kind == "f" and b.dtype.kind == "f"):
-            if a.dtype.kind in "fiu" and b.dtype.kind in "fiu":
-                diff = np.abs(a.astype(float) - b.astype(float))
-                out.append(f"{path}: differs, max |difference| {np.nanmax(diff):.3g} at {int((diff > 0).sum())} entries")
-            else:
-                out.append(f"{path}: differs at {int((a != b).sum())} entries")
-    elif isinstance(a, dict) and isinstance(b, dict):
-        if set(a) != set(b):
-            out.append(f"{path}: keys {sorted(a)} recorded, {sorted(b)} recomputed")
-        for key in set(a) & set(b):
-            _compare(a[key], b[key], f"{path}.{key}", out)
-    elif is_dataclass(a):
-        for f in fields(a):
-            _compare(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}", out)
-    elif isinstance(a, float) and isinstance(b, float):
-        if not (a == b or (np.isnan(a) and np.isnan(b))):
-            out.append(f"{path}: {a!r} recorded, {b!r} recomputed (difference {abs(a - b):.3g})")
-    elif a != b:
-        out.append(f"{path}: {a!r} recorded, {b!r} recomputed")
+    compare_values(a, b, path, iteration, what, out, kind)
 
 
 def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[int, Recomputed]]:
@@ -117,37 +106,42 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
     kept: dict[int, Recomputed] = {}
     for k in range(run.n_iterations):
         it = run.iteration(k)
-        found: list[str] = []
+        found: list[Discrepancy] = []
+
+        def cmp(a, b, path, kind=None, _k=k, _found=found):
+            _compare(a, b, path, _found, _k, "iteration", kind)
+
         if it.batch is not None:  # (a record made with --record-batches searches or none keeps fewer)
             redone = recompute(run.started, it, run.partition_at(k))
             grad = redone.grad
             if k in searched:
                 kept[k] = redone
-            _compare(it.grad_mean, grad.mean, "gradient.mean", found)
-            _compare(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory", found)
-            _compare(it.baseline, grad.baseline, "gradient.baseline", found)
+            cmp(it.grad_mean, grad.mean, "gradient.mean")
+            cmp(it.grad_per_trajectory, grad.per_trajectory, "gradient.per_trajectory")
+            cmp(it.baseline, grad.baseline, "gradient.baseline")
             report.rederived += 1
         elif k in searched:
             report.unverifiable.append(k)
-        _compare(previous_after, it.params_before, "parameters (previous params_after vs params_before)", found)
+        cmp(previous_after, it.params_before, "parameters (previous params_after vs params_before)", "decision")
         stat = test.update(it.grad_mean, it.grad_per_trajectory)
-        _compare(it.convergence_statistic, stat, "convergence statistic", found)
+        cmp(it.convergence_statistic, stat, "convergence statistic", "value")
         params = it.params_before
         split = splits.get(k)
         if split is not None:  # replication (the split's own check is in recheck())
             m = split.region
             params = np.concatenate([it.params_before, it.params_before[m * p:(m + 1) * p]])
-            _compare(split.params_replicated, params, "split.params_replicated", found)
+            cmp(split.params_replicated, params, "split.params_replicated", "decision")
             optimizer.grow(np.arange(m * p, (m + 1) * p))
         elif not np.array_equal(it.grad_applied, it.grad_mean):
-            found.append("grad_applied differs from the gradient without a split")
+            found.append(Discrepancy(k, "iteration", "grad_applied", "decision",
+                                     "differs from the gradient without a split"))
         optimizer.step_size = scheduled_step(c.step_size, c.step_schedule, k)
-        _compare(it.step_size, optimizer.step_size, "step size", found)
+        cmp(it.step_size, optimizer.step_size, "step size", "decision")
         after = optimizer.step(params, it.grad_applied)
-        _compare(it.params_after, after, "update (params_after)", found)
-        _compare(it.optimizer_state, optimizer.state(), "optimizer state", found)
+        cmp(it.params_after, after, "update (params_after)", "decision")
+        cmp(it.optimizer_state, optimizer.state(), "optimizer state", "decision")
         previous_after = it.params_after
-        report.differences.extend(Difference(k, "iteration", f) for f in found)
+        report.differences.extend(found)
         report.iterations += 1
         due = test.converged() or (c.max_epoch_iterations is not None and k - since + 1 >= c.max_epoch_iterations)
         if not (expanding and due):
@@ -171,6 +165,8 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
 def recheck(run: Run) -> RecheckReport:
     """Re-run every recorded expansion attempt on its stored batch and compare."""
     report = RecheckReport(str(run.path), convention=run.started.split_test.convention)
+    where = compare_platforms(run.platform, describe_platform())
+    report.platform, report.same_numerics = where.sentence, where.same_numerics
     if run.metadata.get("gaps.run", {}).get("record_dtype") == "float32":
         report.note = ("this record stores states and actions in float32, so recomputed gradients differ by "
                        "rounding: exact re-checking needs a float64 record (the default)")
@@ -184,7 +180,7 @@ def recheck(run: Run) -> RecheckReport:
     due, recomputed = _walk_iterations(run, report)
     for k in sorted(set(by_iteration) ^ due):
         what = "attempt without a due convergence test" if k in by_iteration else "no attempt where one was due"
-        report.differences.append(Difference(k, "attempt timing", what))
+        report.differences.append(Discrepancy(k, "attempt timing", "expansion attempt", "decision", what))
     for k, recorded in sorted(by_iteration.items()):
         report.attempts += 1
         redone = recomputed.get(k)
@@ -195,21 +191,29 @@ def recheck(run: Run) -> RecheckReport:
         found, lemma_error, expanded = check_attempt(run.started, redone, recorded, splits.get(k))
         report.lemma_max_relative_error = max(report.lemma_max_relative_error, lemma_error)
         report.expansions += expanded
-        report.differences.extend(Difference(k, "split search", f) for f in found)
+        report.differences.extend(found)
     return report
 
 
-def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], recorded_split) -> tuple[list[str], float, int]:
+def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched],
+                  recorded_split) -> tuple[list[Discrepancy], float, int]:
     """Re-run the expansion attempt of one iteration on its stored batch and compare it with the
     recorded searches and split. Returns (differences, Lemma 3.1 max relative error, 1 if it
     expanded else 0)."""
     c, p = started.config, started.params_per_region
     it, policy, grad = redone.iteration, redone.policy, redone.grad
     k, batch = it.iteration, it.batch
-    found: list[str] = []  # the gradient itself is compared per iteration
+    found: list[Discrepancy] = []  # the gradient itself is compared per iteration
+
+    def flag(path: str, detail: str) -> None:
+        found.append(Discrepancy(k, "split search", path, "decision", detail))
+
+    def cmp(a, b, path, kind=None):
+        _compare(a, b, path, found, k, "split search", kind)
+
     regions = policy.partition.locate(batch.states[:, :-1])
     if not np.array_equal(regions[batch.alive], batch.regions[batch.alive]):
-        found.append("stored region indices differ from the partition's")
+        flag("batch.regions", "stored region indices differ from the partition's")
     live = ListRecorder()
     # The test's settings from the config, not the record; its numerical conventions (zero rule,
     # baseline form) from the record, so that older records re-check under theirs.
@@ -218,13 +222,13 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
     split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
     redone_searches = live.of(SplitSearched)
     if len(redone_searches) != len(recorded):
-        found.append(f"{len(recorded)} searches recorded, {len(redone_searches)} recomputed")
+        flag("searches", f"{len(recorded)} recorded vs {len(redone_searches)} recomputed")
     for a, b in zip(recorded, redone_searches):
-        _compare(a, b, f"search {a.attempt}", found)
+        cmp(a, b, f"search {a.attempt}")
     expanded = 0
     if (split is None) != (recorded_split is None):
-        found.append(f"decision: {'a split' if recorded_split else 'no split'} recorded, "
-                     f"{'a split' if split else 'no split'} recomputed")
+        flag("decision", f"{'a split' if recorded_split else 'no split'} recorded, "
+                         f"{'a split' if split else 'no split'} recomputed")
     elif split is not None:
         result, post_grad, new_policy = split
         for name, a, b in (("region", recorded_split.region, result.region), ("axis", recorded_split.axis, result.axis),
@@ -233,10 +237,10 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
                            ("new_epoch", recorded_split.new_epoch, it.epoch + 1),
                            ("grad_left", recorded_split.grad_left, result.grad_left),
                            ("grad_right", recorded_split.grad_right, result.grad_right)):
-            _compare(a, b, f"split.{name}", found)
-        _compare(it.grad_applied, post_grad, "post-split gradient", found)
+            cmp(a, b, f"split.{name}")
+        cmp(it.grad_applied, post_grad, "post-split gradient", "value")
         if not recorded_split.partition.equals(new_policy.partition):
-            found.append("partition after the split differs")
+            flag("split.partition", "the partition after the split differs")
         expanded = 1
     lemma = 0.0
     for s in recorded:  # Lemma 3.1 on the stored samples, every candidate
@@ -251,5 +255,5 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
         err = float(np.abs(left + right - parent[None]).max() / scale)
         lemma = max(lemma, err)
         if err > LEMMA_TOLERANCE:
-            found.append(f"Lemma 3.1: left + right differs from the parent by {err:.3g} (relative), search {s.attempt}")
+            flag(f"search {s.attempt}: Lemma 3.1", f"left + right differs from the parent by {err:.3g} (relative)")
     return found, lemma, expanded

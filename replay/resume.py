@@ -64,7 +64,11 @@ from recorders.schema import (
     log_time,
 )
 
+from recorders.platform_info import compare as compare_platforms
+from recorders.platform_info import describe as describe_platform
+
 from .recheck import _compare, check_attempt
+from .rounding import ULP_BOUND, Discrepancy, RoundingSummary
 from .run import rebuild_policy, recompute
 
 
@@ -294,6 +298,13 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
         except ConfigError as e:
             raise ResumeError(str(e)) from None
     notes = []
+    where = compare_platforms(metadata.get("gaps.platform"), describe_platform())
+    if where.same_numerics is not True:
+        notes.append(f"{where.sentence}; the continued iterations are computed with this machine's, so the record "
+                     "equals an uninterrupted run on this machine only if that run computed the recorded iterations "
+                     "the same (docs/reproducibility.md)")
+    elif where.same_cpu is False:
+        notes.append(where.sentence)
     record_dtype = {"<f8": "float64", "<f4": "float32"}.get(started_message.record_dtype, "float64")
     if record_dtype == "float32":
         notes.append("the record stores states and actions in float32: resuming is exact (it needs only "
@@ -320,7 +331,8 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
         entry = {
             "source_digest": file_digest(source), "resumed_at_iteration": kept,
             "command_line": " ".join(command_line), "unix_time_ns": time.time_ns(),
-            "source_versions": metadata.get("gaps.versions", {}), **git_state(),
+            "source_versions": metadata.get("gaps.versions", {}), "source_platform": metadata.get("gaps.platform", {}),
+            **git_state(),
         }
         resumed_from = json.loads(run_meta.get("resumed_from", "[]")) + [entry]
         recorder.write_run_metadata({**run_meta, "config_json": json.dumps(config.to_dict(), sort_keys=True),
@@ -419,7 +431,12 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
     n = state.iteration
     parts = {topic: _decode(topic, data) for topic, _, _, data in last.messages if topic in ITERATION_TOPICS}
     it = codec.decode_iteration(parts)
-    found: list[str] = []
+    found: list[Discrepancy] = []
+    k = n - 1
+
+    def cmp(a, b, path, kind=None):
+        _compare(a, b, path, found, k, "iteration", kind)
+
     # The policy and optimizer after the last update.
     state.policy = rebuild_policy(started, it.params_after, _partition_after(started, splits, n))
     state.optimizer = new_optimizer(config, len(it.params_after))
@@ -432,7 +449,7 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
     if n >= 2:
         previous = codec.decode_update(updates[0], f"iteration {n - 2}")
         before.load_state(previous["optimizer_state"], len(it.params_before))
-        _compare(previous["params_after"], it.params_before, "parameters (previous params_after vs params_before)", found)
+        cmp(previous["params_after"], it.params_before, "parameters (previous params_after vs params_before)", "decision")
     split = next((s for s in splits if s.iteration == n - 1), None)
     params = it.params_before
     if split is not None:
@@ -440,17 +457,17 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
         params = np.concatenate([params, params[split.region * p:(split.region + 1) * p]])
         before.grow(np.arange(split.region * p, (split.region + 1) * p))
     before.step_size = scheduled_step(config.step_size, config.step_schedule, n - 1)
-    _compare(it.step_size, before.step_size, "step size", found)
-    _compare(it.params_after, before.step(params, it.grad_applied), "update (params_after)", found)
-    _compare(it.optimizer_state, before.state(), "optimizer state", found)
+    cmp(it.step_size, before.step_size, "step size", "decision")
+    cmp(it.params_after, before.step(params, it.grad_applied), "update (params_after)", "decision")
+    cmp(it.optimizer_state, before.state(), "optimizer state", "decision")
     if not last.of("/split/search"):  # (an attempt restarts the window after its statistic was recorded)
-        _compare(it.convergence_statistic, state.convergence.statistic(), "convergence statistic", found)
+        cmp(it.convergence_statistic, state.convergence.statistic(), "convergence statistic", "value")
     # Its gradient and split decision, re-derived from the stored batch.
     if it.batch is not None and _float64_batch(it):
         redone = recompute(started, it, _partition_after(started, splits, n - 1))
         for name in ("mean", "per_trajectory", "baseline"):
             recorded = {"mean": it.grad_mean, "per_trajectory": it.grad_per_trajectory, "baseline": it.baseline}[name]
-            _compare(recorded, getattr(redone.grad, name), f"gradient.{name}", found)
+            cmp(recorded, getattr(redone.grad, name), f"gradient.{name}")
         searches = [codec.decode_split_search(_decode("/split/search", d), started.split_test)
                     for d in last.of("/split/search")]
         if searches:
@@ -458,9 +475,11 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
             found.extend(differences)
     elif it.batch is None:
         notes.append(f"iteration {n - 1} has no stored batch: its gradient was not re-derived from samples")
-    if found:
-        raise ResumeError(f"{source}: the last complete iteration ({n - 1}) does not re-check ({found[0]}); "
-                          "refusing to continue it (gaps replay recheck shows every difference)")
+    rounding = RoundingSummary.of(found)
+    if not rounding.within(ULP_BOUND):
+        worst = rounding.decisions[0] if rounding.decisions else rounding.worst
+        raise ResumeError(f"{source}: the last complete iteration ({n - 1}) does not re-check ({worst.path}: "
+                          f"{worst.detail}); refusing to continue it (gaps replay recheck shows every difference)")
 
 
 def _float64_batch(it: IterationDone) -> bool:

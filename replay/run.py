@@ -8,6 +8,8 @@ iteration. A file cut short by a crash has no summary; it is read front to back 
 
 from __future__ import annotations
 
+import json
+
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,6 +155,29 @@ class Run:
                 f"{len(self.splits)} expansions, {state})")
 
     # -- structure ---------------------------------------------------------------------------
+
+    @property
+    def platform(self) -> dict[str, str] | None:
+        """The platform the record's latest part was computed on (`recorders.platform_info`);
+        None for records made before records named theirs."""
+        return self.metadata.get("gaps.platform")
+
+    @property
+    def platforms(self) -> list[tuple[int, dict[str, str]]]:
+        """(first iteration, platform) of every part of the record: the original run and each
+        `gaps resume` of it ({} where a part names no platform)."""
+        try:
+            resumed = json.loads(self.metadata.get("gaps.run", {}).get("resumed_from", "[]"))
+        except (ValueError, RecursionError):
+            resumed = []
+        resumed = [r for r in resumed if isinstance(r, dict)] if isinstance(resumed, list) else []
+        parts, start = [], 0
+        for r in resumed:
+            source = r.get("source_platform")
+            parts.append((start, source if isinstance(source, dict) else {}))
+            start = int(r.get("resumed_at_iteration", start)) if str(r.get("resumed_at_iteration", "")).isdigit() else start
+        parts.append((start, self.platform or {}))
+        return parts
 
     @property
     def expansions(self) -> list[int]:

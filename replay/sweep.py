@@ -36,6 +36,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from gaps.config import Config, ConfigError
+from gaps.cpu_dispatch import PINNED_ENVIRONMENT
 from gaps.envs import MUJOCO_ENVS
 from gaps.events import IterationDone, ListRecorder, Tee
 from gaps.train import train
@@ -421,7 +422,11 @@ class RayExecutor:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
         except Exception as e:  # ConnectionError, ValueError, RuntimeError, ...
             raise SweepError(f"cannot reach a Ray cluster at {address!r}: {str(e).splitlines()[0][:200]}") from None
-        self.task = ray.remote(num_cpus=1, max_retries=3)(run_one)
+        # The workers compute with the pinned CPU paths too (gaps.cpu_dispatch): a Ray worker may import
+        # numpy before it imports gaps, and on a cluster it does not inherit this process's environment.
+        pinned = {name: os.environ[name] for name in PINNED_ENVIRONMENT if name in os.environ}
+        self.task = ray.remote(num_cpus=1, max_retries=3,
+                               runtime_env={"env_vars": pinned} if pinned else None)(run_one)
         self.workers = workers
         self._check_storage(out)
 

@@ -2,22 +2,35 @@
 
 from __future__ import annotations
 
+import gaps  # noqa: I001 - first, as in the gaps command: pins numpy's CPU paths before numpy loads
+
 import dataclasses
 import numbers
+import platform
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
-from gaps import ListRecorder, train
+from gaps import ListRecorder, cpu_dispatch, train
 from gaps.events import Tee
 from recorders.mcap_reader import RecordingError, read_recording
 from recorders.mcap_recorder import McapRecorder
 
 WALL_CLOCK = "/run/wall_clock"
+
+
+def pytest_configure(config) -> None:
+    """The suite's expected bits (the committed sample, exact re-checks) hold on every x86-64 CPU
+    only with the pinned CPU paths: refuse to run without them, saying why."""
+    outcome = cpu_dispatch.outcome()
+    if platform.machine() in cpu_dispatch.X86_64 and outcome.get("applied") != "yes":
+        raise pytest.UsageError("the tests need numpy's and OpenBLAS's CPU paths pinned (gaps.cpu_dispatch): "
+                                f"{outcome.get('reason', 'pin() did not run')}")
 
 
 def assert_same(a, b, path: str = "event") -> None:
@@ -66,6 +79,14 @@ def assert_identical(path, reference) -> None:
         assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
         for i, (a, b) in enumerate(zip(got[topic], want[topic])):
             assert a == b, f"{topic} message {i} differs"
+
+
+def write_events(path, events) -> None:
+    """A record of `events` as `gaps.train` would have emitted them (e.g. tampered copies)."""
+    rec = McapRecorder(path, command_line=["test"])
+    for e in events:
+        rec.record(e)
+    rec.close()
 
 
 def record_run(config, path) -> ListRecorder:

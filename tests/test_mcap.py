@@ -84,7 +84,7 @@ def test_independent_read_with_plain_mcap_and_protobuf(lqr2d_run):
     assert counts["/iteration/scalars"] == counts["/iteration/batch"] == len(iterations)
     assert counts["/split/search"] == sum(isinstance(e, SplitSearched) for e in events)
     np.testing.assert_array_equal(first_states, iterations[0].batch.states)
-    assert set(metadata) == {"gaps.run", "gaps.versions"}
+    assert set(metadata) == {"gaps.run", "gaps.versions", "gaps.platform"}
 
 
 def test_rerun_mcap_check_accepts_the_file(lqr2d_run):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import record_run
+from conftest import record_run, write_events
 from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
@@ -37,11 +37,7 @@ MANY_SPLITS = Config(env="lqr1d", algo="gaps", iterations=400, optimizer="adam",
                      expansion_retries=50, max_splits=8, seed=2)
 
 
-def write(path, events) -> None:
-    rec = McapRecorder(path, command_line=["test"])
-    for e in events:
-        rec.record(e)
-    rec.close()
+write = write_events  # (the name these tests were written with)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +50,7 @@ def test_recheck_reproduces_every_decision_exactly(recorded):
     path, live = recorded
     run = open_run(path)
     report = recheck(run)
-    assert report.ok, report.differences[:5]
+    assert report.exact, report.differences[:5]  # made here: every number bit for bit, not only within ulps
     assert report.expansions == len(live.of(SplitApplied)) >= 4
     attempts = {e.iteration for e in live.of(SplitSearched)}
     assert report.attempts == len(attempts) > report.expansions  # failed attempts were re-checked too
@@ -127,7 +123,8 @@ def test_recheck_reports_tampering(tmp_path, recorded):
     write(path, events)
     report = recheck(open_run(path))
     assert not report.ok
-    assert any(d.iteration == s.iteration and "rayleigh_p" in d.detail for d in report.differences)
+    tampered = [d for d in report.differences if d.iteration == s.iteration and "rayleigh_p" in d.path]
+    assert tampered and tampered[0].kind == "value" and tampered[0].ulps > report.ulp_bound  # far beyond rounding
     # A changed reward changes the recomputed gradient.
     j = next(j for j, e in enumerate(live.events) if isinstance(e, IterationDone) and e.iteration == s.iteration)
     it = live.events[j]
@@ -138,7 +135,7 @@ def test_recheck_reports_tampering(tmp_path, recorded):
     path = tmp_path / "tampered2.mcap"
     write(path, events)
     report = recheck(open_run(path))
-    assert any(d.iteration == s.iteration and "gradient" in d.detail for d in report.differences)
+    assert any(d.iteration == s.iteration and "gradient" in d.path for d in report.differences)
 
 
 def test_whatif_with_recorded_settings_reproduces_the_decision(recorded):
@@ -299,7 +296,8 @@ def test_cli_recheck_fails_on_tampered_file(tmp_path, recorded):
     events[i] = dataclasses.replace(s, result=dataclasses.replace(s.result, chosen=(s.result.chosen + 1) % len(s.result.thresholds)))
     write(tmp_path / "t.mcap", events)
     result = gaps_cli("replay", "recheck", str(tmp_path / "t.mcap"))
-    assert result.returncode == 1 and "differences" in result.stdout
+    assert result.returncode == 1 and "1 decision differs" in result.stdout
+    assert f"decision: iteration {s.iteration}: split search: search 0.result.chosen:" in result.stdout
 
 
 def _tampered(live, tmp_path, name, change) -> "RecheckReport":
@@ -338,7 +336,7 @@ def test_recheck_catches_settings_history_and_split_tampering(tmp_path, recorded
     for name, change, where in (("alpha", alpha, "alpha"), ("params", params, "params_after"),
                                 ("actions", actions, "gradient"), ("replicated", replicated, "params_replicated")):
         report = _tampered(live, tmp_path, name, change)
-        assert not report.ok and any(where in d.detail for d in report.differences), (name, report.differences[:3])
+        assert not report.ok and any(where in d.path for d in report.differences), (name, report.differences[:3])
 
 
 def test_flipped_bytes_never_escape_as_tracebacks(tmp_path, recorded):

@@ -15,6 +15,8 @@ from conftest import assert_identical
 
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # before ray is imported: bind 127.0.0.1
 
+from gaps.cpu_dispatch import BLAS_CORE, PINNED_ENVIRONMENT  # noqa: E402
+from replay.run import open_run  # noqa: E402
 from replay.sweep import RecordOptions, SweepError, _probe_directory, plan, sweep  # noqa: E402
 
 ray = pytest.importorskip("ray")
@@ -26,8 +28,14 @@ NO_RERUN = RecordOptions(rerun=False)
 
 @pytest.fixture(scope="module")
 def cluster():
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    c.add_node(num_cpus=1)
+    # Started without the pinned CPU paths in its environment, as a cluster started elsewhere would
+    # be: the sweep's tasks must bring them (their runtime_env), or the records differ on AVX-512 CPUs.
+    pinned = {k: os.environ.pop(k) for k in list(PINNED_ENVIRONMENT) if k in os.environ}
+    try:
+        c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+        c.add_node(num_cpus=1)
+    finally:
+        os.environ.update(pinned)
     ray.init(address=c.address, log_to_driver=False)
     try:
         assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
@@ -49,6 +57,8 @@ def test_two_node_cluster_sweep_equals_the_local_sweep(cluster, tmp_path):
     assert hosts["executor"] == "ray"
     for a, b in zip(specs, specs_ray):
         assert_identical(b.path, a.path)
+        platform = open_run(b.path).platform  # what numpy said in the Ray worker
+        assert platform["numpy.simd_in_use"] == "" and platform["blas.numpy.core"] == BLAS_CORE, platform
 
 
 @pytest.mark.slow
