@@ -33,6 +33,7 @@ LIMITS: dict[str, tuple[int, str]] = {
     "candidates": (_UINT32, "recorded as uint32 (SplitSearch.candidates_setting)"),
     "min_angles": (_UINT32, "recorded as uint32 (SplitSearch.min_angles)"),
     "max_splits": (_INT63, "compared with numpy int64 counts"),
+    "split_window": (_UINT32, "pooled iterations are recorded as a count"),
     "expansion_retries": (_INT63, "compared with numpy int64 counts"),
     "convergence_window": (_UINT32, "a window longer than any run"),
     "max_epoch_iterations": (_INT63, "compared with numpy int64 counts"),
@@ -41,6 +42,10 @@ LIMITS: dict[str, tuple[int, str]] = {
 }
 # Settings that cannot change what a run computes (only how fast): `gaps replay diff` reports them apart.
 RESULT_NEUTRAL = ("threads",)
+# Settings added after records of format 1 were first written, with the value that does what those
+# records did: a record holds them only when they differ from it (so a run at these values writes
+# exactly the bytes it wrote before), and a reader fills them in.
+RECORDED_WHEN_CHANGED = {"split_window": 1, "split_ess_floor": 0.5}
 
 
 class ConfigError(ValueError):
@@ -86,6 +91,14 @@ class Config:
     split_correction: str = _opt("none", "multiple-testing control over the candidates of one search: none, "
                                  "holm (family-wise error) or bh (Benjamini-Hochberg false discovery rate)",
                                  CORRECTIONS)
+    split_window: int = _opt(1, "batches a split search pools: the last K batches of the convergence window "
+                             "(drawn since the last expansion attempt, so all of this epoch), each trajectory "
+                             "importance-weighted to the searching policy; 1 is the paper's single batch. Fewer "
+                             "when the window is shorter or the weights fall below --split-ess-floor (see "
+                             "docs/algorithm.md)")
+    split_ess_floor: float = _opt(0.5, "a pooled search uses the longest window whose importance weights have an "
+                                  "effective sample size >= this fraction of its trajectories (at worst the "
+                                  "searching iteration's own batch)")
     max_splits: int | None = _opt(None, "maximum number of expansions (default: unlimited)")
     expansion_retries: int = _opt(0, "failed expansion attempts tolerated before expansion stops for good; "
                                   "0 is Algorithm 1 (stop at the first attempt where no region has a valid "
@@ -149,6 +162,8 @@ class Config:
             (0 < self.alpha < 1, f"alpha must be in (0, 1); got {self.alpha}"),
             (self.candidates >= 1, f"candidates must be >= 1; got {self.candidates}"),
             (self.min_angles >= 2, f"min_angles must be >= 2; got {self.min_angles}"),
+            (self.split_window >= 1, f"split_window must be >= 1 (1: the paper's single batch); got {self.split_window}"),
+            (0 < self.split_ess_floor <= 1, f"split_ess_floor must be in (0, 1]; got {self.split_ess_floor}"),
             (self.max_splits is None or self.max_splits >= 0, f"max_splits must be >= 0; got {self.max_splits}"),
             (self.expansion_retries >= 0, f"expansion_retries must be >= 0; got {self.expansion_retries}"),
             (self.convergence_window >= 2, f"convergence_window must be >= 2; got {self.convergence_window}"),
@@ -191,18 +206,26 @@ class Config:
         horizon = self.horizon or env_preset(self.env).horizon
         steps = self.batch * (horizon + 1)
         per_step = env.state_dim + env.action_dim * (env.state_dim + 2)  # states, actions, scores, terms
-        needed = 8 * 8 * steps * per_step + 8 * 6 * self.candidates * self.batch * max(env.action_dim, 1)
+        window = self.split_window if self.algo == "gaps" else 1  # a pooled search holds the window's batches
+        needed = (8 * 8 * steps * per_step * window
+                  + 8 * 6 * self.candidates * self.batch * window * max(env.action_dim, 1))
         engine = getattr(env, "memory_estimate", None)  # the MuJoCo tasks' simulation state
         if engine is not None:
             needed += engine(self.batch)
         if needed > MEMORY_BUDGET:
             raise ConfigError(
-                f"batch {self.batch} x horizon {horizon} x candidates {self.candidates} on {self.env} needs about "
+                f"batch {self.batch} x horizon {horizon} x candidates {self.candidates}"
+                f"{f' x split window {window}' if window > 1 else ''} on {self.env} needs about "
                 f"{needed / 2**30:.0f} GiB per iteration (limit {MEMORY_BUDGET / 2**30:.0f} GiB)"
             )
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Every setting, as recorded (`config_json`): those of RECORDED_WHEN_CHANGED only when changed."""
+        d = asdict(self)
+        for name, value in RECORDED_WHEN_CHANGED.items():
+            if d[name] == value:
+                del d[name]
+        return d
 
     @staticmethod
     def from_dict(d: dict) -> "Config":

@@ -77,6 +77,10 @@ class GradientEstimate:
             to_go = np.broadcast_to((total + 3.0 * total.max(initial=0.0))[:, None], a.shape)
         return np.abs(self.scores) * to_go[..., None]
 
+    def rounding_scale_block(self, block: slice, zero_rule: str) -> np.ndarray | None:
+        """`rounding_scale` of a block of components, or None under the exact zero rule (which needs none)."""
+        return None if zero_rule == "exact" else self.rounding_scale[:, :, block]
+
 
 def _safe_ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     out = np.zeros_like(num)
@@ -118,8 +122,15 @@ def estimate_gradient(
     estimator: str = "gpomdp",
     baseline: str = "optimal",
     baseline_form: str = "centred",
+    weights: np.ndarray | None = None,
 ) -> GradientEstimate:
-    """Gradient estimate from per-step scores (N, H, D), rewards (N, H) and alive (N, H)."""
+    """Gradient estimate from per-step scores (N, H, D), rewards (N, H) and alive (N, H).
+
+    weights (N,) > 0: importance weights of trajectories drawn by other policies (a pooled split
+    search, `gaps.pooling`). The baseline is then the importance-weighted one (c^2 times the
+    weight in both sums), `mean` is the weighted mean sum_i w_i g_i / N, and `per_trajectory`
+    and `step_terms` stay *unweighted* (g_i, phi_i): the caller weights them where it needs
+    to, so that which side gradients are zero does not depend on the weights."""
     if baseline not in BASELINES:
         raise ValueError(f"unknown baseline {baseline!r}; choose one of {BASELINES}")
     if baseline_form not in BASELINE_FORMS:
@@ -136,6 +147,8 @@ def estimate_gradient(
             c2 = _cumsum_steps(s) ** 2  # (N, H, D)
             if not all_alive:
                 c2 *= live
+            if weights is not None:
+                c2 *= weights[:, None, None]
             den = c2.sum(axis=0)
             if centred:
                 ref = _reference(c2, w[..., None])  # (H, D)
@@ -150,6 +163,8 @@ def estimate_gradient(
         ret = w.sum(axis=1)
         if baseline == "optimal":
             c2 = s.sum(axis=1) ** 2  # (N, D)
+            if weights is not None:
+                c2 *= weights[:, None]
             den = c2.sum(axis=0)
             if centred:
                 ref = _reference(c2, ret[:, None])  # (D,)
@@ -163,4 +178,5 @@ def estimate_gradient(
         raise ValueError(f"unknown estimator {estimator!r}; choose one of {ESTIMATORS}")
     phi = s * to_go
     per_traj = phi.sum(axis=1)
-    return GradientEstimate(per_traj.mean(axis=0), per_traj, b, phi, s, w, alive, estimator)
+    mean = per_traj.mean(axis=0) if weights is None else (weights[:, None] * per_traj).mean(axis=0)
+    return GradientEstimate(mean, per_traj, b, phi, s, w, alive, estimator)

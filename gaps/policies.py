@@ -33,6 +33,10 @@ class BaseFamily(Protocol):
         """grad_theta log pi(a | theta) for (..., P) parameter rows and (..., dA) actions."""
         ...
 
+    def log_prob(self, theta_rows: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """log pi(a | theta) up to a constant that does not depend on theta, (...) for (..., P) rows."""
+        ...
+
 
 @dataclass(frozen=True)
 class GaussianMean:
@@ -51,6 +55,10 @@ class GaussianMean:
 
     def score(self, theta_rows, actions):
         return (actions - theta_rows) / self.sigma**2
+
+    def log_prob(self, theta_rows, actions):
+        # (the normalising constant -dA log(sigma sqrt(2 pi)) is the same for every theta)
+        return -0.5 * (((actions - theta_rows) / self.sigma) ** 2).sum(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -83,6 +91,13 @@ class Softmax:
         probs = self._probs(theta_rows)[..., :-1]
         onehot = actions.astype(np.int64) == np.arange(self.n_actions - 1)
         return onehot - probs
+
+    def log_prob(self, theta_rows, actions):
+        logits = np.concatenate([theta_rows, np.zeros(theta_rows.shape[:-1] + (1,))], axis=-1)
+        top = logits.max(axis=-1, keepdims=True)
+        log_norm = top[..., 0] + np.log(np.exp(logits - top).sum(axis=-1))
+        chosen = np.take_along_axis(logits, actions.astype(np.int64), axis=-1)[..., 0]
+        return chosen - log_norm
 
 
 def _one_or_batch(states, dim: int) -> tuple[np.ndarray, bool]:
@@ -229,6 +244,21 @@ class PiecewisePolicy:
         dense = np.zeros((n, h, m, p))
         dense[np.arange(n)[:, None], np.arange(h)[None, :], regions] = self.base.score(self.theta[regions], actions)
         return dense.reshape(n, h, m * p)
+
+    def block_scores(self, actions, regions, region: int) -> np.ndarray:
+        """(N, H, P): the block of region `region` of `step_scores` (zero at steps elsewhere)."""
+        inside = (regions == region)[..., None]
+        return np.where(inside, self.base.score(self.theta[region], actions), 0.0)
+
+    def trajectory_log_ratio(self, thetas: np.ndarray, batches: np.ndarray, actions, regions, alive) -> np.ndarray:
+        """log pi_self(tau_i) - log pi_theta(tau_i) of N trajectories, (N,): the log importance
+        weight of trajectory i, drawn by the policy with parameters thetas[batches[i]] (rows
+        (M, P)) under this partition, to this policy. Exact: the environment's transition
+        densities cancel, and so does the base family's normalising constant.
+        actions (N, H, dA), regions (N, H), alive (N, H); thetas (B, M, P), batches (N,)."""
+        own = self.base.log_prob(self.theta[regions], actions)
+        other = self.base.log_prob(thetas[batches[:, None], regions], actions)
+        return np.where(alive, own - other, 0.0).sum(axis=1)
 
     def split(self, region: int, axis: int, threshold: float) -> "PiecewisePolicy":
         """Replicate region's parameters into both children (theta' equivalent to theta, Sec. 3)."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .gpomdp import GradientEstimate
+from .pooling import PooledWindow, PoolInfo
 from .rollout import Batch
 from .split_test import SplitTest, SplitTestSettings, split_test, zero_sides
 
@@ -47,6 +48,9 @@ def sample_candidates(
     return np.stack(np.unravel_index(flat, weights.shape), axis=1).astype(np.int64)
 
 
+DENSE_WIDTH = 64  # up to this many steps per trajectory in the region, count by comparison (see below)
+
+
 def candidate_gradients(
     coordinate: np.ndarray, in_region: np.ndarray, phi: np.ndarray, thresholds: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -57,31 +61,43 @@ def candidate_gradients(
     with its rounding scales); thresholds (K,). Returns left, right, each (K, N, P).
     """
     n, _, p = phi.shape
-    traj, step = np.nonzero(in_region)  # row-major: grouped by trajectory
-    x = coordinate[traj, step]
-    order = np.lexsort((x, traj))
-    traj, x, terms = traj[order], x[order], phi[traj[order], step[order]]
-    q = len(x)
-    counts = np.bincount(traj, minlength=n)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    # Per-trajectory prefix sums in a padded (N, L+1, P) layout, so that each left sum is a
-    # partial sum of that trajectory's own terms (rounding relative to the trajectory only).
+    counts = in_region.sum(axis=1)
     width = int(counts.max(initial=0))
-    padded = np.zeros((n, width, p))
-    padded[traj, np.arange(q) - start[traj]] = terms
+    # Each trajectory's steps in the region sorted by s[xi] (stable: ties keep the step order),
+    # the others (NaN) after them: row i's first counts[i] entries, in an (N, L) layout.
+    x = np.where(in_region, coordinate, np.nan)
+    order = np.argsort(x, axis=1, kind="stable")[:, :width]
+    x = np.take_along_axis(x, order, axis=1)
+    inside = np.arange(width)[None, :] < counts[:, None]
+    # Per-trajectory prefix sums, so that each left sum is a partial sum of that trajectory's
+    # own terms (rounding relative to the trajectory only).
+    padded = np.where(inside[..., None], np.take_along_axis(phi, order[..., None], axis=1), 0.0)
     prefix = np.zeros((n, width + 1, p))
     np.cumsum(padded, axis=1, out=prefix[:, 1:])
     suffix = np.zeros((n, width + 1, p))
     suffix[:, :width] = np.cumsum(padded[:, ::-1], axis=1)[:, ::-1]
-    # Rank of each step among all the region's values: s_t[xi] <= c iff rank <= #{x <= c}.
-    x_sorted = np.sort(x)
-    rank = np.searchsorted(x_sorted, x, side="right")
-    key = traj * (q + 1) + rank  # increasing along the (trajectory, x) order
+    n_left = _count_left(x, inside, counts, thresholds)  # (K, N): steps with s[xi] <= c
+    flat = np.arange(n)[None, :] * (width + 1) + n_left
+    return (np.take(prefix.reshape(-1, p), flat, axis=0), np.take(suffix.reshape(-1, p), flat, axis=0))
+
+
+def _count_left(x: np.ndarray, inside: np.ndarray, counts: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """(K, N) number of each trajectory's sorted region values x (N, L) that are <= each threshold.
+
+    Few steps per trajectory: compared directly (NaN padding compares False). Many: one global
+    ranking and a search per (candidate, trajectory) -- s <= c iff rank(s) <= #{values <= c}."""
+    if x.shape[1] <= DENSE_WIDTH:  # (K, L, N): the sum over L runs along contiguous rows of N
+        return (np.ascontiguousarray(x.T)[None] <= thresholds[:, None, None]).sum(axis=1, dtype=np.int64)
+    n = len(x)
+    traj = np.nonzero(inside)[0]  # grouped by trajectory, sorted within each
+    values = x[inside]
+    q = len(values)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    x_sorted = np.sort(values)
+    key = traj * (q + 1) + np.searchsorted(x_sorted, values, side="right")  # increasing along the layout
     n_below = np.searchsorted(x_sorted, thresholds, side="right")  # (K,)
-    query = np.arange(n)[None, :] * (q + 1) + n_below[:, None]  # (K, N)
-    n_left = np.searchsorted(key, query, side="right") - start[None, :]
-    rows = np.arange(n)[None, :]
-    return prefix[rows, n_left], suffix[rows, n_left]
+    query = np.arange(n)[None, :] * (q + 1) + n_below[:, None]
+    return np.searchsorted(key, query, side="right") - start[None, :]
 
 
 @dataclass(frozen=True)
@@ -96,9 +112,10 @@ class SplitSearchResult:
     norm_left: np.ndarray  # (K,) ||mean_i g_left_i||
     norm_right: np.ndarray  # (K,)
     chosen: int  # index of the selected candidate, -1 if none is valid
-    grad_left: np.ndarray  # (P,) mean left gradient of the chosen candidate (empty if none)
+    grad_left: np.ndarray  # (P,) mean left gradient of the chosen candidate over this iteration's batch (empty if none)
     grad_right: np.ndarray  # (P,)
-    chosen_angles: np.ndarray  # (N,) angle of each trajectory for the chosen candidate (NaN: excluded)
+    chosen_angles: np.ndarray  # (N,) angle of each (pooled) trajectory for the chosen candidate (NaN: excluded)
+    pool: PoolInfo | None = None  # a pooled search (--split-window > 1): what it ran on
 
     @property
     def found(self) -> bool:
@@ -117,12 +134,15 @@ def evaluate_candidates(
     axis: int,
     candidate_steps: np.ndarray,
     settings: SplitTestSettings,
+    pool: PooledWindow | None = None,
 ) -> SplitSearchResult:
     """Phases 3-4 for given candidate states: gradients, split test (`settings.test`,
     `settings.correction`), selection by ||g_l|| + ||g_r|| among the valid ones (the paper's,
-    for every test)."""
+    for every test). With `pool` (a pooled search, `gaps.pooling`), the candidates are still
+    states of this iteration's batch, and the test and the selection run on the pool."""
     thresholds = batch.states[candidate_steps[:, 0], candidate_steps[:, 1], axis]
-    return evaluate_thresholds(batch, grad, region, params_per_region, axis, thresholds, settings, candidate_steps)
+    return evaluate_thresholds(batch, grad, region, params_per_region, axis, thresholds, settings, candidate_steps,
+                               pool)
 
 
 def evaluate_thresholds(
@@ -134,29 +154,41 @@ def evaluate_thresholds(
     thresholds: np.ndarray,
     settings: SplitTestSettings,
     candidate_steps: np.ndarray | None = None,
+    pool: PooledWindow | None = None,
 ) -> SplitSearchResult:
     """`evaluate_candidates` for arbitrary thresholds (e.g. a grid); candidate_steps -1 if not states."""
     if candidate_steps is None:
         candidate_steps = np.full((len(thresholds), 2), -1, dtype=np.int64)
-    in_region = region_steps(batch, region)
     p = params_per_region
     block = slice(region * p, (region + 1) * p)
-    terms = grad.step_terms[:, :, block]
-    bounded = settings.zero_rule != "exact"
-    if bounded:
-        terms = np.concatenate([terms, grad.rounding_scale[:, :, block]], axis=-1)
-    left, right = candidate_gradients(batch.states[:, :-1, axis], in_region, terms, thresholds)
-    (left, scale_left), (right, scale_right) = (
-        (x[..., :p], x[..., p:] if bounded else None) for x in (left, right))
-    zero_left = zero_sides(left, scale_left, settings.zero_rule, batch.n, batch.horizon)
-    zero_right = zero_sides(right, scale_right, settings.zero_rule, batch.n, batch.horizon)
-    test, angles = split_test(left, right, zero_left, zero_right, settings)
-    mean_left, mean_right = left.mean(axis=1), right.mean(axis=1)
+    if pool is None:
+        g = side_gradients(batch, grad.step_terms[:, :, block], grad.rounding_scale_block(block, settings.zero_rule),
+                           region, axis, thresholds, settings.zero_rule)
+        weights = None
+    else:
+        terms = pool.region_terms(region, p)
+        g = side_gradients(pool.batch, terms.step_terms, terms.rounding_scale_block(slice(None), settings.zero_rule),
+                           region, axis, thresholds, settings.zero_rule)
+        weights = pool.weights
+    left, right, zero_left, zero_right = g
+    test, angles = split_test(left, right, zero_left, zero_right, settings, weights)
+    if weights is None:
+        mean_left, mean_right = left.mean(axis=1), right.mean(axis=1)
+    else:  # the importance-sampling estimates of the searching policy's E g_l, E g_r
+        mean_left, mean_right = (np.einsum("knp,n->kp", x, weights) / len(weights) for x in (left, right))
     norm_left = np.linalg.norm(mean_left, axis=1)
     norm_right = np.linalg.norm(mean_right, axis=1)
     score = np.where(test.valid, norm_left + norm_right, -np.inf)
     chosen = int(np.argmax(score)) if test.valid.any() else -1
     empty = np.zeros(0)
+    if chosen >= 0 and pool is not None:  # the update's post-split gradient: this iteration's batch (Lemma 3.1)
+        own_left, own_right = candidate_gradients(batch.states[:, :-1, axis], region_steps(batch, region),
+                                                  grad.step_terms[:, :, block], thresholds[chosen:chosen + 1])
+        grad_left, grad_right = own_left[0].mean(axis=0), own_right[0].mean(axis=0)
+    elif chosen >= 0:
+        grad_left, grad_right = mean_left[chosen], mean_right[chosen]
+    else:
+        grad_left = grad_right = empty
     return SplitSearchResult(
         region=region,
         axis=axis,
@@ -166,10 +198,27 @@ def evaluate_thresholds(
         norm_left=norm_left,
         norm_right=norm_right,
         chosen=chosen,
-        grad_left=mean_left[chosen] if chosen >= 0 else empty,
-        grad_right=mean_right[chosen] if chosen >= 0 else empty,
-        chosen_angles=angles[chosen] if chosen >= 0 else np.full(batch.n, np.nan),
+        grad_left=grad_left,
+        grad_right=grad_right,
+        chosen_angles=angles[chosen] if chosen >= 0 else np.full(left.shape[1], np.nan),
+        pool=None if pool is None else pool.info,
     )
+
+
+def side_gradients(batch: Batch, terms: np.ndarray, scale: np.ndarray | None, region: int, axis: int,
+                   thresholds: np.ndarray, zero_rule: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(left, right, zero_left, zero_right) of every candidate: per-trajectory side gradients
+    (K, N, P) of the region's per-step `terms` (N, H, P) and which are zero under `zero_rule`
+    (`scale`: the terms' rounding scales, None for the exact rule), summed in one sorted pass."""
+    p = terms.shape[-1]
+    if scale is not None:
+        terms = np.concatenate([terms, scale], axis=-1)
+    left, right = candidate_gradients(batch.states[:, :-1, axis], region_steps(batch, region), terms, thresholds)
+    (left, scale_left), (right, scale_right) = (
+        (x[..., :p], x[..., p:] if scale is not None else None) for x in (left, right))
+    zero_left = zero_sides(left, scale_left, zero_rule, batch.n, batch.horizon)
+    zero_right = zero_sides(right, scale_right, zero_rule, batch.n, batch.horizon)
+    return left, right, zero_left, zero_right
 
 
 def region_variances(per_trajectory: np.ndarray, n_regions: int, params_per_region: int) -> np.ndarray:

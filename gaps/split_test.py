@@ -66,11 +66,15 @@ Edge cases (decided here, recorded with every search):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
 
+POOLED_WEIGHTING = ("trajectory i drawn at iteration j weighs w_i = pi_theta_k(tau_i) / pi_theta_j(tau_i) "
+                    "(exact, unnormalized); angles: weighted resultant with n -> Kish ESS (sum w)^2 / sum w^2 "
+                    "of the usable angles; inner-product: the pairs (w_i g_l_i, w_i g_r_i)")
+POOLING_KEYS = ("window", "ess_floor", "weighting")
 HALF_PI = np.pi / 2
 UNIT_ROUNDOFF = 2.0**-53
 ZERO_RULES = ("rounding-bound", "exact")
@@ -102,6 +106,20 @@ class SplitTestSettings:
     baseline_form: str = "centred"  # gaps.gpomdp.BASELINE_FORMS
     test: str = "angles"  # SPLIT_TESTS: which test decides validity (older records: angles)
     correction: str = "none"  # CORRECTIONS: control over the K candidates of a search
+    # Pooled searches (issue 22; `gaps.pooling`): recorded only when window > 1, see `recorded`.
+    window: int = 1  # batches of the convergence window a search pools (1: the paper's single batch)
+    ess_floor: float = 0.5  # a pooled window needs ESS >= ess_floor x its trajectories
+    weighting: str = POOLED_WEIGHTING
+
+    def recorded(self) -> dict:
+        """The settings as `RunStarted.split_test_json` holds them: the pooling keys only for a
+        pooled run (window > 1), so that a single-batch run records exactly what it did before
+        issue 22; a reader fills the defaults back in."""
+        out = asdict(self)
+        if self.window == 1:
+            for key in POOLING_KEYS:
+                del out[key]
+        return out
 
     @property
     def legacy(self) -> bool:
@@ -154,6 +172,10 @@ def angles_between(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     Uses Kahan's formula 2 atan2(| |v|u - |u|v |, | |v|u + |u|v |), accurate near 0 and pi
     where arccos of a normalised dot product is not.
     """
+    if left.shape[-1] == 1:  # scalars: the angle is 0 or pi, exactly what the formula gives for them
+        l, r = left[..., 0], right[..., 0]
+        nonzero = (np.abs(l) > 0) & (np.abs(r) > 0)
+        return np.where(nonzero, np.where((l > 0) == (r > 0), 0.0, np.pi), np.nan)
     difference, total, nonzero = kahan_norms(left, right)
     return np.where(nonzero, 2.0 * np.arctan2(difference, total), np.nan)
 
@@ -189,26 +211,62 @@ class AngleTest:
     p_value: np.ndarray  # smallest level at which the sample passes 2-3 (valid at alpha' iff p < alpha')
 
 
-def angle_test(angles: np.ndarray, alpha: float, min_angles: int) -> AngleTest:
-    """Appendix B on each row of `angles` (K, N); NaN entries are excluded trajectories."""
-    return angle_statistics(*angle_sums(np.atleast_2d(angles)), alpha, min_angles)
+def angle_test(angles: np.ndarray, alpha: float, min_angles: int, weights: np.ndarray | None = None) -> AngleTest:
+    """Appendix B on each row of `angles` (K, N); NaN entries are excluded trajectories.
+    weights (N,): importance weights of a pooled search (`weighted_angle_sums`)."""
+    angles = np.atleast_2d(angles)
+    if weights is None:
+        return angle_statistics(*angle_sums(angles), alpha, min_angles)
+    n, cos, sin, equal = _angle_terms(angles)
+    return angle_statistics(*weighted_angle_sums(cos, sin, ~np.isnan(angles), weights), equal, alpha, min_angles,
+                            support=n)
 
 
 def angle_sums(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(n, C, S, equal) of each row of (K, N) angles (eq. 32): usable count, sums of cosines and
     sines, and whether all usable angles are equal."""
+    n, cos, sin, equal = _angle_terms(angles)
+    return n, cos.sum(axis=1), sin.sum(axis=1), equal
+
+
+def _angle_terms(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(n, cos, sin, equal): usable count, cosines and sines (0 where excluded), all usable equal."""
     usable = ~np.isnan(angles)
     n = usable.sum(axis=1)
-    c = np.where(usable, np.cos(angles), 0.0).sum(axis=1)
-    s = np.where(usable, np.sin(angles), 0.0).sum(axis=1)
+    cos = np.where(usable, np.cos(angles), 0.0)
+    sin = np.where(usable, np.sin(angles), 0.0)
     equal = (n > 0) & (np.nanmax(np.where(usable, angles, -np.inf), axis=1, initial=-np.inf)
                        == np.nanmin(np.where(usable, angles, np.inf), axis=1, initial=np.inf))
-    return n, c, s, equal
+    return n, cos, sin, equal
+
+
+def weighted_angle_sums(cos: np.ndarray, sin: np.ndarray, usable: np.ndarray,
+                        weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n_e, C, S) of the importance-weighted angle sample of each row of (K, N) cosines and
+    sines of angles (0 where not usable).
+
+    The mean resultant becomes the weighted one, |sum_i w_i e^{i theta_i}| / sum_i w_i (the
+    importance-sampling estimate of the resultant under the searching policy), and the sample
+    size Kish's effective size n_e = (sum w)^2 / sum w^2 over the usable angles: under
+    uniformity, with the weights held fixed, 2 |sum_i w_i e^{i theta_i}|^2 / sum_i w_i^2 =
+    2 n_e Rbar^2 is chi^2_2 as 2 R^2 / n is unweighted. Returned scaled so that C, S and n_e
+    enter `angle_statistics` in place of C, S and n (R = n_e Rbar); equal weights give n, C, S
+    exactly as `angle_sums` up to rounding.
+    """
+    w = np.where(usable, weights, 0.0)
+    total, squares = w.sum(axis=1), (w * w).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n_e = np.where(total > 0, total * total / squares, 0.0)
+        scale = np.where(total > 0, n_e / total, 0.0)
+    return n_e, (w * cos).sum(axis=1) * scale, (w * sin).sum(axis=1) * scale
 
 
 def angle_statistics(n: np.ndarray, c: np.ndarray, s: np.ndarray, equal: np.ndarray, alpha: float,
-                     min_angles: int) -> AngleTest:
-    """Eqs. 33-37 and the decision from the sums of `angle_sums` (any shape)."""
+                     min_angles: int, support: np.ndarray | None = None) -> AngleTest:
+    """Eqs. 33-37 and the decision from the sums of `angle_sums` (any shape). `support`: the count
+    of usable angles when n is an effective size (a pooled search); recorded as n_angles and
+    compared with min_angles."""
+    support = n if support is None else support
     r = np.hypot(c, s)
     # Equal angles have R = n exactly; summing cosines and sines can leave R a rounding error
     # below n, which arccos near 1 would turn into a spurious ~1e-8 interval width.
@@ -229,10 +287,10 @@ def angle_statistics(n: np.ndarray, c: np.ndarray, s: np.ndarray, equal: np.ndar
     half_width = np.where(defined, np.arccos(np.clip(arg, 0.0, 1.0)), np.nan)
     ci_low = np.maximum(mean - half_width, 0.0)
     ci_high = np.minimum(mean + half_width, np.pi)
-    valid = (n >= min_angles) & (p < alpha) & defined & (ci_low > HALF_PI)
+    valid = (support >= min_angles) & (p < alpha) & defined & (ci_low > HALF_PI)
     p_value = np.maximum(p, _ci_level(nf, r, rbar, mean))
     return AngleTest(
-        n_angles=n,
+        n_angles=support,
         resultant_length=np.where(n > 0, rbar, np.nan),
         rayleigh_statistic=np.where(n > 0, z, np.nan),
         rayleigh_p=np.where(n > 0, p, np.nan),
@@ -359,9 +417,10 @@ def decision(settings: SplitTestSettings, a: AngleTest | None, ip: InnerProductT
 
 
 def decide(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_right: np.ndarray,
-           settings: SplitTestSettings) -> np.ndarray:
+           settings: SplitTestSettings, weights: np.ndarray | None = None) -> np.ndarray:
     """Validity only, for (..., K, N, P) gradients (e.g. many null draws of one search at once):
-    computes just the configured test; the correction runs over K within each leading index."""
+    computes just the configured test; the correction runs over K within each leading index.
+    weights (N,): the importance weights of a pooled search (unweighted gradients in)."""
     if settings.test not in SPLIT_TESTS:
         raise ValueError(f"unknown split test {settings.test!r}; choose one of {SPLIT_TESTS}")
     lead, (n, p) = left.shape[:-2], left.shape[-2:]
@@ -370,9 +429,11 @@ def decide(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_righ
     a = ip = None
     if settings.test == "angles":
         angles = np.where(zeros[0] | zeros[1], np.nan, angles_between(*flat))
-        a = angle_test(angles, settings.alpha, settings.min_angles)
+        a = angle_test(angles, settings.alpha, settings.min_angles, weights)
         a = AngleTest(**{k: v.reshape(lead) for k, v in a.__dict__.items()})
     else:
+        if weights is not None:
+            flat = [x * weights[:, None] for x in flat]
         ip = inner_product_test(*flat, *zeros)
         ip = InnerProductTest(**{k: v.reshape(lead) for k, v in ip.__dict__.items()})
     return decision(settings, a, ip)[0]
@@ -405,7 +466,7 @@ class SplitTest:
 
 
 def split_test(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_right: np.ndarray,
-               settings: SplitTestSettings) -> tuple[SplitTest, np.ndarray]:
+               settings: SplitTestSettings, weights: np.ndarray | None = None) -> tuple[SplitTest, np.ndarray]:
     """Every test on (K, N, P) left/right gradients; validity by `settings.test` and `.correction`.
     Returns the statistics and the (K, N) per-trajectory angles (NaN: excluded).
 
@@ -413,11 +474,19 @@ def split_test(left: np.ndarray, right: np.ndarray, zero_left: np.ndarray, zero_
     non-zero), the inner-product test min(n_left, n_right) >= min_angles. With correction
     `none` the angle test's validity is Appendix B's exactly (`AngleTest.valid`); otherwise a
     candidate with support is valid when its adjusted p-value is below alpha.
+
+    weights (N,) > 0: the importance weights of a pooled search (`gaps.pooling`), with the
+    gradients unweighted. A positive weight does not change an angle; the angle test uses the
+    weighted resultant with the effective sample size (`weighted_angle_sums`), the
+    inner-product test the weighted pairs (w_i g_l_i, w_i g_r_i) -- independent pairs whose
+    means are the searching policy's E g_l, E g_r, so U stays unbiased for <E g_l, E g_r>.
     """
     if settings.test not in SPLIT_TESTS:
         raise ValueError(f"unknown split test {settings.test!r}; choose one of {SPLIT_TESTS}")
     angles = np.where(zero_left | zero_right, np.nan, angles_between(left, right))
-    a = angle_test(angles, settings.alpha, settings.min_angles)
+    a = angle_test(angles, settings.alpha, settings.min_angles, weights)
+    if weights is not None:
+        left, right = left * weights[:, None], right * weights[:, None]
     ip = inner_product_test(left, right, zero_left, zero_right)
     valid, adjusted = decision(settings, a, ip)
     return SplitTest(

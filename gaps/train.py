@@ -8,7 +8,9 @@ expansions. Each iteration:
 2. estimate the gradient (per step, per trajectory, mean) with GPOMDP and its baseline;
 3. GAPS only: if the epoch has converged (`gaps.convergence`), try to expand: regions in
    descending order of gradient variance, for each region the axes in the configured order,
-   for each (region, axis) a split search over sampled candidates (`gaps.split_search`);
+   for each (region, axis) a split search over sampled candidates (`gaps.split_search`),
+   on this iteration's batch or, with `split_window` K > 1, on the last K batches of the
+   convergence window, importance-weighted (`gaps.pooling`);
    the first search with a valid candidate splits its region. Parameters are replicated, the
    optimizer state grows, and this iteration's update uses the post-split gradient computed
    from the same samples (Lemma 3.1), which is the one step of Algorithm 2, line 13.
@@ -24,6 +26,7 @@ continued exactly from a state rebuilt from its record (`replay.resume`).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +50,7 @@ from .gpomdp import estimate_gradient
 from .optim import Adam, ConstantStep, make_optimizer, scheduled_step
 from .partition import Partition
 from .policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
+from .pooling import WindowBatch, pool_window
 from .rollout import rollout
 from .split_search import evaluate_candidates, region_steps, region_variances, sample_candidates
 
@@ -89,6 +93,9 @@ class TrainState:
     expansion_stopped: str = ""  # "", "no valid split" or "max splits"
     split_iterations: list[int] = field(default_factory=list)
     returns_history: list[float] = field(default_factory=list)  # batch mean J of every completed iteration
+    # split_window > 1: the last K - 1 batches of the convergence window (iterations >= since),
+    # oldest first, that the next pooled search will use beside its own
+    window: deque[WindowBatch] = field(default_factory=deque)
 
 
 def iteration_rng(seed: int, iteration: int, stream: int) -> np.random.Generator:
@@ -131,7 +138,8 @@ def initial_state(config: Config, env) -> TrainState:
 
 def split_test_settings(config: Config) -> SplitTestSettings:
     return SplitTestSettings(config.alpha, config.candidates, config.min_angles, test=config.split_test,
-                             correction=config.split_correction)
+                             correction=config.split_correction, window=config.split_window,
+                             ess_floor=config.split_ess_floor)
 
 
 def axis_order(config: Config, epoch: int, state_dim: int, rng: np.random.Generator) -> list[int]:
@@ -199,7 +207,7 @@ def train(config: Config, recorder: Recorder | None = None, start: TrainState | 
                 config.max_epoch_iterations is not None and k - s.since + 1 >= config.max_epoch_iterations
             )
             if s.expanding and due:
-                split = expand(policy, batch, grad, config, settings, s.epoch, k, p, recorder)
+                split = expand(policy, batch, grad, config, settings, s.epoch, k, p, recorder, list(s.window))
                 if split is None:
                     s.failures, s.since = s.failures + 1, k + 1
                     s.convergence.reset()
@@ -228,6 +236,7 @@ def train(config: Config, recorder: Recorder | None = None, start: TrainState | 
                     if config.max_splits is not None and len(s.split_iterations) >= config.max_splits:
                         s.expanding, s.expansion_stopped = False, "max splits"
 
+            remember_window(s, config, k, batch, params_before)
             s.optimizer.step_size = scheduled_step(config.step_size, config.step_schedule, k)
             params_after = s.optimizer.step(policy.params, grad_applied)
             s.policy = policy.with_params(params_after)
@@ -293,21 +302,42 @@ def evaluate_final(config: Config, env, policy, iterations: int) -> RunEvaluated
     return RunEvaluated(iterations, ev.episodes, key, ev.J, ev.stderr, low, high)
 
 
-def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch: int, k: int, p: int, recorder):
+def remember_window(s: TrainState, config: Config, k: int, batch, params_before: np.ndarray) -> None:
+    """Keep iteration k's batch for the next pooled search if it belongs to the window (an
+    attempt at k restarted the window: s.since = k + 1), at most split_window - 1 of them."""
+    if config.split_window <= 1 or not s.expanding:
+        s.window.clear()
+        return
+    if k < s.since:
+        s.window.clear()
+        return
+    s.window.append(WindowBatch(k, batch, params_before))
+    while len(s.window) > config.split_window - 1:
+        s.window.popleft()
+
+
+def expand(policy: PiecewisePolicy, batch, grad, config: Config, settings, epoch: int, k: int, p: int, recorder,
+           window: list[WindowBatch] | None = None):
     """Algorithm 1 lines 3-8 with Algorithm 2: the first valid split over ranked regions and axes.
+    `window`: the convergence window's earlier batches, pooled when config.split_window > 1.
 
     Returns (search result, post-split gradient, expanded policy), or None if nothing is valid.
     """
     m = policy.partition.n_regions
     variances = region_variances(grad.per_trajectory, m, p)
     rng = iteration_rng(config.seed, k, SEARCH_STREAM)
+    pool = None
+    if config.split_window > 1:
+        c = config
+        pool = pool_window(policy, k, batch, list(window or []), c.split_window, c.split_ess_floor, c.gamma,
+                           c.estimator, c.baseline, settings.baseline_form)
     attempt = 0
     for rank, region in enumerate(np.argsort(-variances, kind="stable")):
         region = int(region)
         in_region = region_steps(batch, region)
         for axis in axis_order(config, epoch, policy.partition.state_dim, rng):
             steps = sample_candidates(in_region, config.gamma, config.candidates, rng)
-            result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
+            result = evaluate_candidates(batch, grad, region, p, axis, steps, settings, pool)
             recorder.record(SplitSearched(k, epoch, attempt, rank, float(variances[region]), result, settings))
             attempt += 1
             if result.found:

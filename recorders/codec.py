@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -20,6 +20,7 @@ from gaps.events import (
 )
 from gaps.partition import Partition
 from gaps.rollout import Batch
+from gaps.pooling import PoolInfo
 from gaps.split_search import SplitSearchResult
 from gaps.split_test import SplitTest, legacy_settings
 
@@ -79,7 +80,7 @@ def encode_run_started(e: RunStarted, record_dtype: str, format_version: int, re
         params_per_region=e.params_per_region,
         sigma=e.config.sigma,
         initial_params=encode_array(e.initial_params),
-        split_test_json=json.dumps(asdict(e.split_test), sort_keys=True),
+        split_test_json=json.dumps(e.split_test.recorded(), sort_keys=True),
         record_dtype=record_dtype,
         record_batches=record_batches,
     )
@@ -125,6 +126,21 @@ def decode_run_started(msg) -> RunStarted:
     )
 
 
+def encode_batch(iteration: int, b: Batch, record_dtype: str):
+    """An IterationBatch message (/iteration/batch, or /split/batch for a pooled search)."""
+    batch = CLASSES["IterationBatch"](iteration=iteration)
+    set_array(batch.states, b.states, record_dtype)
+    set_array(batch.actions, b.actions, record_dtype)
+    set_array(batch.rewards, b.rewards)
+    set_array(batch.alive, b.alive)
+    set_array(batch.regions, b.regions, index_dtype(b.regions))
+    return batch
+
+
+def decode_batch(msg, where: str) -> Batch:
+    return Batch(*(_arr(msg, name, where) for name in ("states", "actions", "rewards", "alive")), _regions(msg, where))
+
+
 def encode_iteration(e: IterationDone, record_dtype: str, with_batch: bool = True) -> dict[str, object]:
     """The per-iteration messages, keyed by topic (the batch only `with_batch`). Arrays are filled
     in place (`set_array`): this runs once per iteration, on the training thread. Regions are
@@ -138,13 +154,7 @@ def encode_iteration(e: IterationDone, record_dtype: str, with_batch: bool = Tru
         n_params_after=len(e.params_after), step_size=e.step_size, seed_spawn_key=e.seed_spawn_key,
     )}
     if with_batch:
-        b = e.batch
-        batch = messages["/iteration/batch"] = CLASSES["IterationBatch"](iteration=k)
-        set_array(batch.states, b.states, record_dtype)
-        set_array(batch.actions, b.actions, record_dtype)
-        set_array(batch.rewards, b.rewards)
-        set_array(batch.alive, b.alive)
-        set_array(batch.regions, b.regions, index_dtype(b.regions))
+        messages["/iteration/batch"] = encode_batch(k, e.batch, record_dtype)
     gradient = messages["/iteration/gradient"] = CLASSES["IterationGradient"](iteration=k)
     set_array(gradient.grad_mean, e.grad_mean)
     set_array(gradient.grad_per_trajectory, e.grad_per_trajectory)
@@ -179,8 +189,7 @@ def decode_iteration(parts: dict[str, object]) -> IterationDone:
         iteration=int(s.iteration),
         epoch=int(s.epoch),
         seed_spawn_key=tuple(int(x) for x in s.seed_spawn_key),
-        batch=None if b is None else Batch(*(_arr(b, name, where) for name in ("states", "actions", "rewards", "alive")),
-                                           _regions(b, where)),
+        batch=None if b is None else decode_batch(b, where),
         grad_mean=_arr(g, "grad_mean", where),
         grad_per_trajectory=_arr(g, "grad_per_trajectory", where),
         baseline=_arr(g, "baseline", where),
@@ -207,6 +216,10 @@ def encode_split_search(e: SplitSearched):
     r = e.result
     tests = {name: encode_array(getattr(r.test, name)) for name in _TEST_FIELDS + _NEW_TEST_FIELDS
              if getattr(r.test, name) is not None}
+    if r.pool is not None:  # (a single-batch search writes none of these: its bytes are those of before)
+        tests.update(pooled_iterations=encode_array(r.pool.iterations), pool_ess=r.pool.ess,
+                     window_ess=encode_array(r.pool.window_ess), log_weights=encode_array(r.pool.log_weights),
+                     batch_ess=encode_array(r.pool.batch_ess))
     return CLASSES["SplitSearch"](
         iteration=e.iteration, epoch=e.epoch, attempt=e.attempt, region_rank=e.region_rank, region=r.region,
         axis=r.axis, region_variance=e.region_variance, found=r.found, chosen=r.chosen, threshold=r.threshold,
@@ -229,6 +242,7 @@ def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
         thresholds=_arr(msg, "thresholds", where), test=test, norm_left=_arr(msg, "norm_left", where),
         norm_right=_arr(msg, "norm_right", where), chosen=int(msg.chosen), grad_left=_arr(msg, "grad_left", where),
         grad_right=_arr(msg, "grad_right", where), chosen_angles=_arr(msg, "chosen_angles", where),
+        pool=_pool(msg, where),
     )
     if (msg.alpha, msg.candidates_setting, msg.min_angles) != (settings.alpha, settings.candidates, settings.min_angles):
         settings = replace(settings, alpha=msg.alpha, candidates=int(msg.candidates_setting), min_angles=int(msg.min_angles))
@@ -236,6 +250,22 @@ def decode_split_search(msg, settings: SplitTestSettings) -> SplitSearched:
         settings = replace(settings, test=msg.split_test, correction=msg.correction)
     return SplitSearched(int(msg.iteration), int(msg.epoch), int(msg.attempt), int(msg.region_rank),
                          msg.region_variance, result, settings)
+
+
+def _pool(msg, where: str) -> PoolInfo | None:
+    """The pool of a pooled search (issue 22), None for a single-batch one."""
+    if not msg.HasField("pooled_iterations"):
+        return None
+    iterations = _arr(msg, "pooled_iterations", where)
+    log_weights = _arr(msg, "log_weights", where)
+    window_ess, batch_ess = _arr(msg, "window_ess", where), _arr(msg, "batch_ess", where)
+    if (iterations.ndim != 1 or iterations.dtype.kind not in "iu" or log_weights.ndim != 1 or window_ess.ndim != 1
+            or batch_ess.shape != window_ess.shape):
+        raise FormatError(f"{where}: malformed pool (pooled_iterations, log_weights, window_ess, batch_ess)")
+    if len(iterations) == 0 or len(window_ess) < len(iterations) or len(log_weights) % len(iterations):
+        raise FormatError(f"{where}: pool of {len(iterations)} iterations with {len(log_weights)} weights and "
+                          f"{len(window_ess)} window sizes")
+    return PoolInfo(iterations.astype(np.int64, copy=False), float(msg.pool_ess), window_ess, log_weights, batch_ess)
 
 
 def encode_split_applied(e: SplitApplied):

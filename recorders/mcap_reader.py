@@ -50,6 +50,8 @@ class Recording:
     wall_clock: list[tuple[str, int, int, float]] = field(default_factory=list)  # (event, iteration, unix ns, elapsed s)
     complete: bool = False  # the footer was reached
     problem: str = ""  # why reading stopped before the footer
+    # /split/batch: batches of earlier iterations that a pooled search used, by the iteration that drew them
+    search_batches: dict = field(default_factory=dict)
 
     def of(self, kind: type) -> list:
         return [e for e in self.events if isinstance(e, kind)]
@@ -325,6 +327,8 @@ def _dispatch(rec: Recording, topic: str, msg, parts, started):
             rec.events.append(codec.decode_iteration(parts.pop(int(msg.iteration))))
     elif topic == "/split/search":
         rec.events.append(codec.decode_split_search(msg, started.split_test))
+    elif topic == "/split/batch":
+        rec.search_batches[int(msg.iteration)] = codec.decode_batch(msg, f"pooled batch of iteration {msg.iteration}")
     elif topic == "/split/applied":
         rec.events.append(codec.decode_split_applied(msg))
     elif topic == "/run/evaluation":

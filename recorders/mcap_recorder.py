@@ -151,6 +151,9 @@ class McapRecorder:
         # (iteration, event, partition after it, splits so far) of the last two iterations handed over
         self._recent: deque = deque(maxlen=2)
         self._splits = 0
+        # --record-batches searches with --split-window K > 1: the last K - 1 batches not written
+        # with their iteration, which a pooled search may still use (then written on /split/batch)
+        self._unwritten: deque = deque(maxlen=0)
         self._closed = False
         self.failure: RecordingWriteError | None = None
         self._writer = ChunkWriter(self.output, compression, background=background)
@@ -205,6 +208,8 @@ class McapRecorder:
                 self._run_started(event)
             elif isinstance(event, SplitSearched):
                 self._searched = self._iteration_open = True
+                if event.result.pool is not None:
+                    self._write_pooled_batches(event)
                 self._write("/split/search", codec.encode_split_search(event), event.iteration)
             elif isinstance(event, SplitApplied):
                 self._pending_partition, self._iteration_open = event, True
@@ -220,8 +225,26 @@ class McapRecorder:
         except OSError as e:
             self._fail(e)
 
+    def _write_pooled_batches(self, e: SplitSearched) -> None:
+        """The earlier batches a pooled search looked at that their own iterations did not keep
+        (--record-batches searches), on /split/batch in the searching iteration's chunk, once: every
+        batch of the available window, also those its ESS floor left out (re-deriving that
+        decision needs their weights)."""
+        available = len(e.result.pool.window_ess)
+        wanted = set(range(e.iteration - available + 1, e.iteration))
+        for j, batch in [entry for entry in self._unwritten if entry[0] in wanted]:
+            self._write("/split/batch", codec.encode_batch(j, batch, self._dtype), e.iteration)
+        self._unwritten = deque((entry for entry in self._unwritten if entry[0] not in wanted),
+                                maxlen=self._unwritten.maxlen)
+
+    def remember_batches(self, batches: list[tuple[int, object]]) -> None:
+        """Batches of earlier iterations, not written, that a pooled search may still use."""
+        if self._unwritten.maxlen:
+            self._unwritten.extend(batches)
+
     def _run_started(self, e: RunStarted) -> None:
         self._started = e
+        self._keep_window(e)
         started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION, self.record_batches)
         run = {
             "format_version": str(FORMAT_VERSION),
@@ -247,9 +270,15 @@ class McapRecorder:
         self._writer.add_metadata("gaps.run", run)
         self._writer.add_metadata("gaps.versions", package_versions())
 
+    def _keep_window(self, e: RunStarted) -> None:
+        if self.record_batches == "searches" and e.config.algo == "gaps" and e.config.split_window > 1:
+            self._unwritten = deque(maxlen=e.config.split_window - 1)
+
     def _iteration_done(self, e: IterationDone) -> None:
         keep_batch = self.record_batches == "all" or (self.record_batches == "searches" and self._searched)
         self._searched = False
+        if not keep_batch and self._unwritten.maxlen:
+            self._unwritten.append((e.iteration, e.batch))
         for topic, msg in codec.encode_iteration(e, self._dtype, with_batch=keep_batch).items():
             self._write(topic, msg, e.iteration)
         partition = self._recent[-1][2] if self._recent else (self._started.partition if self._started else None)
@@ -332,6 +361,12 @@ class McapRecorder:
                        output=output, publish=False)
         recorder._seed = seed
         return recorder
+
+    def continue_window(self, started: RunStarted, batches: list[tuple[int, object]]) -> None:
+        """A continued record (its RunStarted is among the copied messages): the batches of the
+        convergence window that `replay.resume` rebuilt, which a pooled search may still use."""
+        self._keep_window(started)
+        self.remember_batches(batches)
 
     def write_run_metadata(self, run: dict[str, str]) -> None:
         """The `gaps.run` and `gaps.versions` metadata records (of a continued record)."""

@@ -84,6 +84,9 @@ MESSAGES: dict[str, list[tuple[str, str]]] = {
         ("split_test", "string"), ("correction", "string"), ("angle_p", "Array"), ("n_left", "Array"),
         ("n_right", "Array"), ("inner_product", "Array"), ("inner_product_se", "Array"),
         ("inner_product_p", "Array"), ("p_adjusted", "Array"),
+        # issue 22: pooled searches (--split-window > 1); absent from single-batch searches
+        ("pooled_iterations", "Array"), ("pool_ess", "double"), ("window_ess", "Array"), ("log_weights", "Array"),
+        ("batch_ess", "Array"),
     ],
     "SplitApplied": [
         ("iteration", "uint64"), ("new_epoch", "uint64"), ("region", "uint32"), ("new_region", "uint32"),
@@ -112,6 +115,7 @@ TOPICS: dict[str, str] = {
     "/run/started": "RunStarted",
     "/partition": "PartitionSnapshot",
     "/split/search": "SplitSearch",
+    "/split/batch": "IterationBatch",
     "/split/applied": "SplitApplied",
     "/iteration/scalars": "IterationScalars",
     "/iteration/batch": "IterationBatch",

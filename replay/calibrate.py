@@ -36,7 +36,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gaps.split_search import candidate_gradients, region_steps
+from gaps.pooling import pool_window
+from gaps.split_search import side_gradients
 from gaps.split_test import (
     CORRECTIONS,
     SPLIT_TESTS,
@@ -47,7 +48,6 @@ from gaps.split_test import (
     decision,
     inner_product_test,
     kahan_norms,
-    zero_sides,
 )
 
 from .run import Run
@@ -61,27 +61,43 @@ CHUNK_ELEMENTS = 4_000_000  # draws x candidates x trajectories x P per chunk (~
 class SearchGradients:
     """The recomputed inputs of one recorded search's test (K candidates, N trajectories)."""
 
-    left: np.ndarray  # (K, N, P)
+    left: np.ndarray  # (K, N, P), unweighted
     right: np.ndarray
     zero_left: np.ndarray  # (K, N) bool, by the record's zero rule
     zero_right: np.ndarray
+    weights: np.ndarray | None = None  # (N,) importance weights of a pooled search (N: its pooled trajectories)
+
+
+class MissingBatches(ValueError):
+    """A pooled search whose earlier batches the record does not hold."""
 
 
 def search_gradients(run: Run, search, recomputed=None) -> SearchGradients:
-    """Left/right gradients of a recorded search's candidates, recomputed from its stored batch."""
+    """Left/right gradients of a recorded search's candidates, recomputed from its stored batch
+    (a pooled search: from the batches it pooled, with their importance weights)."""
     redone = recomputed or run.recompute(search.iteration)
     batch, grad = redone.iteration.batch, redone.grad
     r, p = search.result, run.started.params_per_region
-    block = slice(r.region * p, (r.region + 1) * p)
-    terms = grad.step_terms[:, :, block]
-    bounded = search.settings.zero_rule != "exact"
-    if bounded:
-        terms = np.concatenate([terms, grad.rounding_scale[:, :, block]], axis=-1)
-    left, right = candidate_gradients(batch.states[:, :-1, r.axis], region_steps(batch, r.region), terms, r.thresholds)
-    scale_l, scale_r = (left[..., p:], right[..., p:]) if bounded else (None, None)
-    left, right = left[..., :p], right[..., :p]
-    rule, n, h = search.settings.zero_rule, batch.n, batch.horizon
-    return SearchGradients(left, right, zero_sides(left, scale_l, rule, n, h), zero_sides(right, scale_r, rule, n, h))
+    rule = search.settings.zero_rule
+    if r.pool is None:
+        block = slice(r.region * p, (r.region + 1) * p)
+        g = side_gradients(batch, grad.step_terms[:, :, block], grad.rounding_scale_block(block, rule), r.region,
+                           r.axis, r.thresholds, rule)
+        return SearchGradients(*g)
+    earlier = run.window_batches(search)
+    if earlier is None:
+        raise MissingBatches(f"search at iteration {search.iteration} pooled iterations "
+                             f"{r.pool.iterations[0]}..{search.iteration}, whose batches the record does not hold all of")
+    c = run.config
+    pool = pool_window(redone.policy, search.iteration, batch, earlier, len(earlier) + 1, search.settings.ess_floor,
+                       c.gamma, c.estimator, c.baseline, search.settings.baseline_form)
+    if not np.array_equal(pool.info.iterations, r.pool.iterations):
+        raise MissingBatches(f"search at iteration {search.iteration}: the pool recomputed from the record differs "
+                             "from the recorded one (gaps replay recheck shows why)")
+    terms = pool.region_terms(r.region, p)
+    g = side_gradients(pool.batch, terms.step_terms, terms.rounding_scale_block(slice(None), rule), r.region, r.axis,
+                       r.thresholds, rule)
+    return SearchGradients(*g, weights=pool.weights)
 
 
 def null_valid_counts(g: SearchGradients, settings: SplitTestSettings, null: str, draws: int,
@@ -99,7 +115,8 @@ def null_valid_counts(g: SearchGradients, settings: SplitTestSettings, null: str
     if null == "sign-flip" and settings.test == "angles":
         return decision(settings, _sign_flip_angle_test(g, settings, transform > 0), None)[0].sum(axis=-1)
     if null == "sign-flip":
-        ip = inner_product_test(g.left, g.right, g.zero_left, g.zero_right, signs=transform)
+        left, right = (g.left, g.right) if g.weights is None else (g.left * g.weights[:, None], g.right * g.weights[:, None])
+        ip = inner_product_test(left, right, g.zero_left, g.zero_right, signs=transform)
         return decision(settings, None, ip)[0].sum(axis=-1)
     chunk = max(1, CHUNK_ELEMENTS // max(k * n * p, 1))
     counts = np.empty(draws, dtype=np.int64)
@@ -114,7 +131,9 @@ def null_valid_counts(g: SearchGradients, settings: SplitTestSettings, null: str
         else:
             right = g.right[:, t].transpose(1, 0, 2, 3)  # (d, k, n, p): trajectory i gets t[i]'s
             zero_right = g.zero_right[:, t].transpose(1, 0, 2)
-        counts[start:start + d] = decide(left, right, zero_left, zero_right, settings).sum(axis=-1)
+            if g.weights is not None:  # pair i weighs w_i; its right gradient keeps its own weight w_t[i]
+                right = right * (g.weights[t] / g.weights[None, :])[:, None, :, None]
+        counts[start:start + d] = decide(left, right, zero_left, zero_right, settings, g.weights).sum(axis=-1)
     return counts
 
 
@@ -126,14 +145,25 @@ def _sign_flip_angle_test(g: SearchGradients, settings: SplitTestSettings, keep:
     flipped = 2.0 * np.arctan2(total, difference)
     cos_k, cos_f = np.where(usable, np.cos(kept), 0.0), np.where(usable, np.cos(flipped), 0.0)
     sin_k, sin_f = np.where(usable, np.sin(kept), 0.0), np.where(usable, np.sin(flipped), 0.0)
+    support = np.broadcast_to(usable.sum(axis=1), (len(keep), len(usable)))
+    if g.weights is not None:  # the weighted resultant and effective size (`weighted_angle_sums`)
+        w = np.where(usable, g.weights, 0.0)
+        cos_k, cos_f, sin_k, sin_f = (w * x for x in (cos_k, cos_f, sin_k, sin_f))
+        total, squares = w.sum(axis=1), (w * w).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            n_e = np.where(total > 0, total * total / squares, 0.0)
+            scale = np.where(total > 0, n_e / total, 0.0)
     e = keep.astype(float)  # (D, N)
     c = cos_f.sum(axis=1)[None, :] + e @ (cos_k - cos_f).T  # (D, K)
     s = sin_f.sum(axis=1)[None, :] + e @ (sin_k - sin_f).T
-    n = np.broadcast_to(usable.sum(axis=1), c.shape)
     chosen = np.where(keep[:, None, :], kept[None], flipped[None])  # (D, K, N)
     high = np.where(usable[None], chosen, -np.inf).max(axis=2)
     low = np.where(usable[None], chosen, np.inf).min(axis=2)
-    return angle_statistics(n, c, s, (n > 0) & (high == low), settings.alpha, settings.min_angles)
+    equal = (support > 0) & (high == low)
+    if g.weights is None:
+        return angle_statistics(support, c, s, equal, settings.alpha, settings.min_angles)
+    n = np.broadcast_to(n_e, c.shape)
+    return angle_statistics(n, c * scale, s * scale, equal, settings.alpha, settings.min_angles, support=support)
 
 
 @dataclass
@@ -234,7 +264,7 @@ def calibrate(run: Run, null: str = "sign-flip", draws: int = 200, seed: int = 0
         if s.iteration not in cache:
             cache = {s.iteration: run.recompute(s.iteration)}  # the searches of one iteration share it
         g = search_gradients(run, s, cache[s.iteration])
-        observed = decide(g.left, g.right, g.zero_left, g.zero_right, settings)
+        observed = decide(g.left, g.right, g.zero_left, g.zero_right, settings, g.weights)
         tested = _tested(g, settings)
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(index,))))
         counts = null_valid_counts(g, settings, null, draws, rng)

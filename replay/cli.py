@@ -96,7 +96,8 @@ def _add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = (
 def _add_record_format_flags(group) -> None:
     group.add_argument("--record-batches", choices=RECORD_BATCHES, default="all",
                        help="which iterations keep their samples (/iteration/batch): all, searches (only where a split "
-                       "search ran: every split decision can still be re-checked from its samples; gradients, "
+                       "search ran, and the earlier batches a pooled search used (--split-window), on /split/batch: "
+                       "every split decision can still be re-checked from its samples; gradients, "
                        "parameters and scalars are kept at every iteration) or none (default: all)")
     group.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
                        help="precision of the recorded states and actions; everything else is always "
@@ -288,6 +289,10 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--axis", type=int, help="another split axis")
     p.add_argument("--region", type=int, help="another region (at that iteration)")
     p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
+    p.add_argument("--split-window", type=int, metavar="K",
+                   help="pool the last K batches of the search's convergence window, importance-weighted (1: its "
+                   "own batch alone), as far as the record holds them (--record-batches all: every batch; searches: "
+                   "those the recorded search pooled) (default: the recorded run's)")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
     p = command("calibrate", "is a recorded split decision more than chance? Re-run the recorded test (or "
                 "another) on every search's stored left/right gradients under a null built from the same samples, "

@@ -151,6 +151,8 @@ def searches_list(run) -> list[dict]:
             "chosen_threshold": r.threshold if r.found else None,
             "p_chosen": float(r.test.rayleigh_p[r.chosen]) if r.found else None,
             "p_min": float(np.nanmin(p)) if np.isfinite(p).any() else None,
+            "pooled_iterations": None if r.pool is None else r.pool.iterations.tolist(),
+            "pool_ess": None if r.pool is None else r.pool.ess,
         })
     return out
 
@@ -161,17 +163,27 @@ def cmd_searches(args) -> int:
     if args.json:
         _print_json(rows)
         return 0
+    pooled = any(r["pooled_iterations"] is not None for r in rows)
     print(f"{'search':>6s} {'iteration':>9s} {'epoch':>5s} {'region':>6s} {'axis':>4s} {'candidates':>10s} "
-          f"{'tested':>6s} {'valid':>5s} {'chosen threshold':>16s} {'p (chosen)':>10s} {'p (min)':>9s}")
+          f"{'tested':>6s} {'valid':>5s} {'chosen threshold':>16s} {'p (chosen)':>10s} {'p (min)':>9s}"
+          + (f" {'pooled':>7s} {'ESS':>8s}" if pooled else ""))
     for r in rows:
         chosen = "-" if r["chosen_threshold"] is None else f"{r['chosen_threshold']:.6g}"
         p = "-" if r["p_chosen"] is None else f"{r['p_chosen']:.3g}"
         p_min = "-" if r["p_min"] is None else f"{r['p_min']:.3g}"
+        pool = "" if not pooled else (f" {len(r['pooled_iterations']):7d} {r['pool_ess']:8.1f}"
+                                      if r["pooled_iterations"] is not None else f" {'-':>7s} {'-':>8s}")
         print(f"{r['search']:6d} {r['iteration']:9d} {r['epoch']:5d} {r['region']:6d} {r['axis']:4d} {r['candidates']:10d} "
-              f"{r['tested']:6d} {r['valid']:5d} {chosen:>16s} {p:>10s} {p_min:>9s}")
+              f"{r['tested']:6d} {r['valid']:5d} {chosen:>16s} {p:>10s} {p_min:>9s}{pool}")
     if not rows:
         print("no split searches recorded")
     return 0
+
+
+def _iterations_text(iterations: list[int]) -> str:
+    if not iterations:
+        return "its own batch only"
+    return f"iterations {iterations[0]}..{iterations[-1]}" if len(iterations) > 1 else f"iteration {iterations[0]}"
 
 
 def cmd_whatif(args) -> int:
@@ -181,7 +193,7 @@ def cmd_whatif(args) -> int:
     with open_run(args.run) as run:
         w = whatif(run, args.search, alpha=args.alpha, split_test=args.split_test, correction=args.split_correction,
                    candidates=args.candidates, all_states=args.all_states,
-                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
+                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed, window=args.split_window)
     if args.plot:
         plot_whatif(w, args.plot)
     d = w.as_dict()
@@ -192,6 +204,12 @@ def cmd_whatif(args) -> int:
           f"alpha {d['alpha']}, {d['candidate_set']}")
     print(f"  test: {d['recorded_split_test']} / correction {d['recorded_correction']} recorded, "
           f"{d['split_test']} / {d['correction']} in the what-if")
+    if d["recorded_pooled_iterations"] or d["pooled_iterations"]:
+        print(f"  pooled batches: {_iterations_text(d['recorded_pooled_iterations'])} recorded, "
+              f"{_iterations_text(d['pooled_iterations'])} in the what-if (window {d['split_window']}"
+              + (f", ESS {d['pool_ess']:.1f}" if d["pool_ess"] is not None else "") + ")")
+    if d["window_note"]:
+        print(f"  note: {d['window_note']}")
     print(f"  {'':10s} {'candidates':>10s} {'valid':>6s} {'split at':>12s} {'||g_l||+||g_r||':>16s}")
     for name in ("recorded", "what_if"):
         s = d[name]

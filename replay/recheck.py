@@ -23,6 +23,7 @@ import numpy as np
 from gaps.convergence import ConvergenceTest
 from gaps.events import ListRecorder, SplitSearched
 from gaps.optim import make_optimizer, scheduled_step
+from gaps.pooling import WindowBatch
 from gaps.split_search import candidate_gradients, region_steps
 from gaps.train import expand
 
@@ -100,10 +101,11 @@ def _compare(a, b, path: str, out: list[str]) -> None:
         out.append(f"{path}: {a!r} recorded, {b!r} recomputed")
 
 
-def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[int, Recomputed]]:
+def _walk_iterations(run: Run, report: RecheckReport) -> tuple[dict[int, int], dict[int, Recomputed]]:
     """Every iteration, in order: recompute the gradient from the stored batch, replay the
     optimizer update and the convergence statistic. Returns the iterations where the run's
-    rules called for an expansion attempt, and the recomputed iterations that have searches."""
+    rules called for an expansion attempt (each with the first iteration of its convergence
+    window), and the recomputed iterations that have searches."""
     c = run.config
     searched = {s.iteration for s in run.searches}
     splits = {s.iteration: s for s in run.splits}
@@ -112,12 +114,14 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
                                c.adam_eps)
     p = run.started.params_per_region
     expanding = c.algo == "gaps" and (c.max_splits is None or c.max_splits > 0)
-    since, failures, n_splits, due_at = 0, 0, 0, set()
+    since, failures, n_splits, due_at = 0, 0, 0, {}
     previous_after = run.started.initial_params
     kept: dict[int, Recomputed] = {}
     for k in range(run.n_iterations):
         it = run.iteration(k)
         found: list[str] = []
+        if it.batch is None and run.config.split_window > 1:  # a pooled search may have kept it (/split/batch)
+            it = replace(it, batch=run.batch(k))
         if it.batch is not None:  # (a record made with --record-batches searches or none keeps fewer)
             redone = recompute(run.started, it, run.partition_at(k))
             grad = redone.grad
@@ -152,7 +156,7 @@ def _walk_iterations(run: Run, report: RecheckReport) -> tuple[set[int], dict[in
         due = test.converged() or (c.max_epoch_iterations is not None and k - since + 1 >= c.max_epoch_iterations)
         if not (expanding and due):
             continue
-        due_at.add(k)
+        due_at[k] = since
         if split is not None:
             n_splits, since = n_splits + 1, k + 1
             test.reset()
@@ -182,7 +186,7 @@ def recheck(run: Run) -> RecheckReport:
         by_iteration.setdefault(s.iteration, []).append(s)
     splits = {s.iteration: s for s in run.splits}
     due, recomputed = _walk_iterations(run, report)
-    for k in sorted(set(by_iteration) ^ due):
+    for k in sorted(set(by_iteration) ^ set(due)):
         what = "attempt without a due convergence test" if k in by_iteration else "no attempt where one was due"
         report.differences.append(Difference(k, "attempt timing", what))
     for k, recorded in sorted(by_iteration.items()):
@@ -192,17 +196,38 @@ def recheck(run: Run) -> RecheckReport:
             if run.iteration(k).batch is None:
                 continue
             redone = run.recompute(k)
-        found, lemma_error, expanded = check_attempt(run.started, redone, recorded, splits.get(k))
+        window = convergence_window(run, k, due.get(k, k))
+        if window is None:  # a pooled search whose earlier batches the record does not hold
+            report.unverifiable.append(k)
+            continue
+        found, lemma_error, expanded = check_attempt(run.started, redone, recorded, splits.get(k), window)
         report.lemma_max_relative_error = max(report.lemma_max_relative_error, lemma_error)
         report.expansions += expanded
         report.differences.extend(Difference(k, "split search", f) for f in found)
     return report
 
 
-def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], recorded_split) -> tuple[list[str], float, int]:
-    """Re-run the expansion attempt of one iteration on its stored batch and compare it with the
-    recorded searches and split. Returns (differences, Lemma 3.1 max relative error, 1 if it
-    expanded else 0)."""
+def convergence_window(run: Run, k: int, since: int, window: int | None = None) -> list[WindowBatch] | None:
+    """The earlier batches a pooled search at k pools by the run's rules (iterations since..k-1
+    of the convergence window, at most `window` - 1 of them; default: the run's split_window),
+    from the record; [] for single-batch runs, None if the record lacks one of them."""
+    window = run.config.split_window if window is None else window
+    if window <= 1 or run.config.algo != "gaps":
+        return []
+    out = []
+    for j in range(max(since, k - window + 1), k):
+        batch = run.batch(j)
+        if batch is None:
+            return None
+        out.append(WindowBatch(j, batch, run.params_at(j)))
+    return out
+
+
+def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], recorded_split,
+                  window: list[WindowBatch] | None = None) -> tuple[list[str], float, int]:
+    """Re-run the expansion attempt of one iteration on its stored batch (and, for a pooled run,
+    the convergence window's earlier batches `window`) and compare it with the recorded searches
+    and split. Returns (differences, Lemma 3.1 max relative error, 1 if it expanded else 0)."""
     c, p = started.config, started.params_per_region
     it, policy, grad = redone.iteration, redone.policy, redone.grad
     k, batch = it.iteration, it.batch
@@ -214,8 +239,9 @@ def check_attempt(started, redone: Recomputed, recorded: list[SplitSearched], re
     # The test's settings from the config, not the record; its numerical conventions (zero rule,
     # baseline form) from the record, so that older records re-check under theirs.
     settings = replace(started.split_test, alpha=c.alpha, candidates=c.candidates, min_angles=c.min_angles,
-                       test=c.split_test, correction=c.split_correction)
-    split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live)
+                       test=c.split_test, correction=c.split_correction, window=c.split_window,
+                       ess_floor=c.split_ess_floor)
+    split = expand(policy, batch, grad, c, settings, it.epoch, k, p, live, window)
     redone_searches = live.of(SplitSearched)
     if len(redone_searches) != len(recorded):
         found.append(f"{len(recorded)} searches recorded, {len(redone_searches)} recomputed")

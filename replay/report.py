@@ -117,7 +117,7 @@ def read_run(path: Path) -> RunRecord:
             eval_episodes=ev.episodes if ev is not None else None,
             J_last10=float(series["J"][-LAST:].mean()) if n else float("nan"),
             params=int(policy.n_params), splits=len(run.splits), split_iterations=run.expansions,
-            wall_time_s=run.wall_time(), config=c.to_dict(), curve=series["J"].tolist(), policy=shape,
+            wall_time_s=run.wall_time(), config=asdict(c), curve=series["J"].tolist(), policy=shape,
             git_commit=meta.get("git_commit", ""), versions=run.metadata.get("gaps.versions", {}),
         )
 
@@ -199,7 +199,7 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
     labels = {}  # the settings that differ between the rows of one (env, algo)
     for env, algo in {(e, a) for e, a, _ in groups}:
         variants = [json.loads(k) for e, a, k in groups if (e, a) == (env, algo)]
-        differ = sorted(k for k in variants[0] if any(v.get(k) != variants[0].get(k) for v in variants))
+        differ = sorted(k for k in set().union(*variants) if any(v.get(k) != variants[0].get(k) for v in variants))
         for v in variants:
             labels[(env, algo, json.dumps(v, sort_keys=True))] = ", ".join(f"{k}={_shown(v.get(k))}" for k in differ)
     order = {e: i for i, e in enumerate(ENV_ORDER)}

@@ -45,11 +45,14 @@ from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimi
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from gaps.config import Config, ConfigError
+from gaps.config import RECORDED_WHEN_CHANGED, Config, ConfigError
 from gaps.envs import make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.optim import scheduled_step
-from gaps.train import TrainState, initial_state, new_convergence_test, new_optimizer, split_test_settings, train
+from gaps.pooling import WindowBatch
+from gaps.rollout import rollout
+from gaps.train import (ROLLOUT_STREAM, TrainState, initial_state, iteration_rng, new_convergence_test, new_optimizer,
+                        split_test_settings, train)
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, iter_records, open_indexed, open_mcap
 from recorders.mcap_recorder import McapRecorder, git_state
@@ -259,7 +262,7 @@ def _refuse_finished(source: Path, iterations: int | None) -> None:
 def _check_config(started: RunStarted, started_message, source: Path) -> None:
     """Refuse records whose rules this version would not follow exactly."""
     recorded = json.loads(started_message.config_json)
-    missing = {f.name for f in fields(Config)} - set(recorded)
+    missing = {f.name for f in fields(Config)} - set(recorded) - set(RECORDED_WHEN_CHANGED)
     if missing:
         raise ResumeError(f"{source}: made by an older gaps-toolkit (its config lacks {', '.join(sorted(missing))}); "
                           "continuing it with this version would not be exact")
@@ -347,6 +350,8 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     window = config.convergence_window
     gradients: deque[bytes] = deque(maxlen=window)
     updates: deque[bytes] = deque(maxlen=2)
+    # (iteration, /iteration/batch or None, /iteration/update) of the last split_window iterations
+    recent: deque[tuple[int, bytes | None, bytes]] = deque(maxlen=max(config.split_window, 1))
     last: _Group | None = None
     k = 0
     for group in groups:
@@ -359,6 +364,7 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
         J.append(_decode("/iteration/scalars", scalars).J)
         gradients.extend(group.of("/iteration/gradient"))
         updates.extend(group.of("/iteration/update"))
+        recent.append((k, next(iter(group.of("/iteration/batch")), None), group.of("/iteration/update")[0]))
         if group.of("/split/search"):
             attempts.append(k)
         splits.extend(codec.decode_split_applied(_decode("/split/applied", d)) for d in group.of("/split/applied"))
@@ -370,8 +376,50 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     if k == 0:
         return initial_state(config, env), 0
     state = _rebuild(started, config, k, J, splits, attempts, [_decode("/iteration/gradient", g) for g in gradients])
-    _check_tail(source, started, config, state, last, [_decode("/iteration/update", u) for u in updates], splits, notes)
+    state.window.extend(_redraw_window(started, config, env, state, recent, splits))
+    recorder.continue_window(started, [(w.iteration, w.batch) for w in state.window])
+    tail_window = _tail_window(started, config, k, attempts, recent, last)
+    _check_tail(source, started, config, state, last, [_decode("/iteration/update", u) for u in updates], splits, notes,
+                tail_window)
     return state, k
+
+
+def _recent_params(recent, j: int) -> np.ndarray:
+    (update,) = [u for i, _, u in recent if i == j]
+    return codec.decode_update(_decode("/iteration/update", update), f"iteration {j}")["params_before"]
+
+
+def _redraw_window(started: RunStarted, config: Config, env, state: TrainState, recent, splits) -> list[WindowBatch]:
+    """The convergence window's batches the next pooled search will use (`TrainState.window`),
+    drawn again from their seed streams with the recorded parameters that drew them: exact, and
+    independent of what the record kept (--record-batches, --record-dtype float32)."""
+    if config.algo != "gaps" or config.split_window <= 1 or not state.expanding:
+        return []
+    n = state.iteration
+    out = []
+    for j in range(max(state.since, n - config.split_window + 1), n):
+        params = _recent_params(recent, j)
+        policy = rebuild_policy(started, params, _partition_after(started, splits, j))
+        batch = rollout(env, policy, config.batch, config.horizon, iteration_rng(config.seed, j, ROLLOUT_STREAM))
+        out.append(WindowBatch(j, batch, params))
+    return out
+
+
+def _tail_window(started: RunStarted, config: Config, n: int, attempts: list[int], recent, last: _Group):
+    """The earlier batches of a pooled attempt at the last complete iteration, from the record
+    (their own /iteration/batch or the attempt's /split/batch); None if it lacks one."""
+    if config.split_window <= 1 or not attempts or attempts[-1] != n - 1:
+        return []
+    since = attempts[-2] + 1 if len(attempts) > 1 else 0
+    kept = {int(m.iteration): m for m in (_decode("/split/batch", d) for d in last.of("/split/batch"))}
+    out = []
+    for j in range(max(since, n - config.split_window), n - 1):
+        (own,) = [b for i, b, _ in recent if i == j]
+        msg = _decode("/iteration/batch", own) if own is not None else kept.get(j)
+        if msg is None:
+            return None
+        out.append(WindowBatch(j, codec.decode_batch(msg, f"iteration {j}"), _recent_params(recent, j)))
+    return out
 
 
 def _rebuild(started: RunStarted, config: Config, n: int, J: list[float], splits: list[SplitApplied],
@@ -414,7 +462,7 @@ def _partition_after(started: RunStarted, splits: list[SplitApplied], k: int):
 
 
 def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainState, last: _Group,
-                updates: list, splits: list[SplitApplied], notes: list[str]) -> None:
+                updates: list, splits: list[SplitApplied], notes: list[str], window) -> None:
     """Re-check the last complete iteration; set the policy and optimizer of `state` from it."""
     n = state.iteration
     parts = {topic: _decode(topic, data) for topic, _, _, data in last.messages if topic in ITERATION_TOPICS}
@@ -453,8 +501,10 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
             _compare(recorded, getattr(redone.grad, name), f"gradient.{name}", found)
         searches = [codec.decode_split_search(_decode("/split/search", d), started.split_test)
                     for d in last.of("/split/search")]
-        if searches:
-            differences, _, _ = check_attempt(started, redone, searches, split)
+        if searches and window is None:
+            notes.append(f"iteration {n - 1}: the record lacks a batch its pooled search used: the search was not re-derived")
+        elif searches:
+            differences, _, _ = check_attempt(started, redone, searches, split, window)
             found.extend(differences)
     elif it.batch is None:
         notes.append(f"iteration {n - 1} has no stored batch: its gradient was not re-derived from samples")

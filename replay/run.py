@@ -20,6 +20,7 @@ from gaps.events import IterationDone, RunEvaluated, RunFinished, RunStarted, Sp
 from gaps.gpomdp import GradientEstimate, estimate_gradient
 from gaps.partition import Partition
 from gaps.policies import GaussianMean, LinearGaussian, PiecewisePolicy, Softmax
+from gaps.pooling import WindowBatch
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordingError, open_indexed, read_recording
 from recorders.schema import ITERATION_TOPICS, REQUIRED_ITERATION_TOPICS, FormatError, log_time
@@ -66,6 +67,9 @@ def rebuild_policy(started: RunStarted, params: np.ndarray, partition: Partition
 def recompute(started: RunStarted, it: IterationDone, partition: Partition | None) -> Recomputed:
     """Iteration `it` as recorded, the policy that acted (under `partition`), and its gradient
     recomputed from the stored batch with the run's estimator and recorded baseline form."""
+    if it.batch is None:
+        raise RecordingError(f"iteration {it.iteration} has no stored batch (the record was made with "
+                             "--record-batches searches or none); it cannot be recomputed from samples")
     policy = rebuild_policy(started, it.params_before, partition)
     b, c = it.batch, started.config
     scores = policy.step_scores(b.states[:, :-1], b.actions, b.regions)
@@ -108,6 +112,7 @@ class Run:
             events = [e for e in rec.events if isinstance(e, (RunStarted, SplitApplied, RunEvaluated, RunFinished))]
             self.n_iterations = len(rec.iterations)
             self._iterations = {e.iteration: e for e in rec.iterations}
+            self._search_batches = rec.search_batches
             self._wall_clock = rec.wall_clock
         started = [e for e in events if isinstance(e, RunStarted)]
         if not started:
@@ -194,7 +199,52 @@ class Run:
         return codec.decode_iteration(parts)
 
     def batch(self, k: int):
-        return self.iteration(k).batch
+        """Batch k: its own /iteration/batch, or the copy a pooled search kept on /split/batch
+        (--record-batches searches); None when the record kept neither."""
+        own = self.iteration(k).batch
+        return own if own is not None else self._search_batch(k)
+
+    def _search_batch(self, k: int):
+        if self._index is None:
+            return self._search_batches.get(k)
+        # written by a search at most split_window - 1 iterations later
+        horizon = log_time(k + max(self.config.split_window, 1))
+        for _, msg in self._index.messages(("/split/batch",), log_time(k), horizon):
+            if int(msg.iteration) == k:
+                return codec.decode_batch(msg, f"pooled batch of iteration {k}")
+        return None
+
+    def window_start(self, k: int) -> int:
+        """The first iteration of the convergence window in which an attempt at k was made: the one
+        after the previous attempt (a split or a failed attempt restarts the window), else 0."""
+        return max((s.iteration + 1 for s in self.searches if s.iteration < k), default=0)
+
+    def held_window(self, k: int, window: int) -> list[WindowBatch]:
+        """The earlier batches a search at k with `window` would pool (oldest first, at most
+        window - 1, all of k's convergence window) as far as the record holds them: the longest
+        run of held batches ending at k - 1."""
+        out = []
+        for j in range(k - 1, max(self.window_start(k), k - window + 1) - 1, -1):
+            batch = self.batch(j)
+            if batch is None:
+                break
+            out.append(WindowBatch(j, batch, self.params_at(j)))
+        return out[::-1]
+
+    def window_batches(self, search: SplitSearched) -> list[WindowBatch] | None:
+        """The earlier batches a recorded pooled search looked at (its available window, oldest
+        first), with the parameters that drew them; None when the record does not hold all of them."""
+        pool = search.result.pool
+        if pool is None:
+            return []
+        out = []
+        k = search.iteration
+        for j in range(k - len(pool.window_ess) + 1, k):
+            batch = self.batch(int(j))
+            if batch is None:
+                return None
+            out.append(WindowBatch(int(j), batch, self.params_at(int(j))))
+        return out
 
     def params_at(self, k: int) -> np.ndarray:
         """Flat parameters of the policy that collected batch k; k = n_iterations: the final ones."""

@@ -1,6 +1,8 @@
 """Ground truth for recorded split searches: the *expected* left and right gradients, by fresh rollouts.
 
 For a recorded search at iteration k, the policy that acted at k is rolled out on `episodes`
+(also for a pooled search, `--split-window`: its importance weights target that policy's
+expected gradients, so the truth is the same)
 fresh episodes (seed stream SeedSequence(seed, spawn_key=(k, 3, attempt)); stream 3 is
 "truth", next to the run's 0 = rollouts, 1 = searches, 2 = evaluation), and for every recorded
 candidate the per-trajectory left/right gradients are computed with the run's estimator and
@@ -91,6 +93,7 @@ class SearchTruth:
     step: str  # how the improvement was computed
     chosen: int  # the recorded choice (-1: none)
     candidates: list[CandidateTruth]
+    pooled_iterations: tuple[int, ...] = ()  # a pooled search: the batches it ran on (truth: the policy at k)
 
     @property
     def chosen_rank(self) -> int | None:
@@ -113,6 +116,7 @@ class SearchTruth:
         return {
             "search": self.index, "iteration": self.iteration, "attempt": self.attempt, "region": self.region,
             "axis": self.axis, "episodes": self.episodes, "seed": self.seed, "seed_spawn_key": list(self.seed_spawn_key),
+            "pooled_iterations": list(self.pooled_iterations),
             "improvement_step": self.step, "chosen": self.chosen, "chosen_rank": self.chosen_rank,
             "chosen_indistinguishable_from_best": self.chosen_indistinguishable_from_best,
             "best_improvement": max(imp) if imp else None,
@@ -224,7 +228,8 @@ def search_truth(run: Run, index: int, episodes: int = 100_000, seed: int | None
         )
         for j in range(kk)
     ]
-    return SearchTruth(index, k, s.attempt, r.region, r.axis, episodes, seed, key, step, r.chosen, candidates)
+    pooled = () if r.pool is None else tuple(int(j) for j in r.pool.iterations)
+    return SearchTruth(index, k, s.attempt, r.region, r.axis, episodes, seed, key, step, r.chosen, candidates, pooled)
 
 
 def _weighted_u(sums: dict, n: int, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

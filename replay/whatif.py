@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gaps.pooling import pool_window
 from gaps.split_search import SplitSearchResult, evaluate_candidates, evaluate_thresholds, region_steps, sample_candidates
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 
@@ -35,6 +36,9 @@ class WhatIf:
     correction: str = "none"
     recorded_test: str = "angles"  # the recorded search's
     recorded_correction: str = "none"
+    window: int = 1  # the what-if's --split-window
+    pooled_iterations: tuple[int, ...] = ()  # what the what-if pooled (empty: a single-batch search)
+    window_note: str = ""  # when the record holds fewer batches than the window asks for
 
     def as_dict(self) -> dict:
         def side(r: SplitSearchResult) -> dict:
@@ -47,7 +51,11 @@ class WhatIf:
             "search": self.search_index, "iteration": self.iteration, "region": self.region, "axis": self.axis,
             "alpha": self.alpha, "split_test": self.split_test, "correction": self.correction,
             "recorded_split_test": self.recorded_test, "recorded_correction": self.recorded_correction,
-            "candidate_set": self.candidate_set, "recorded": side(self.recorded),
+            "candidate_set": self.candidate_set, "split_window": self.window,
+            "recorded_pooled_iterations": [] if self.recorded.pool is None else self.recorded.pool.iterations.tolist(),
+            "pooled_iterations": list(self.pooled_iterations),
+            "pool_ess": None if self.result.pool is None else self.result.pool.ess,
+            "window_note": self.window_note, "recorded": side(self.recorded),
             "what_if": side(self.result), "same_candidates": self.same_candidates,
             "flipped_candidates": [int(i) for i in self.flips],
             "decision_flips": self.recorded.found != self.result.found,
@@ -68,8 +76,13 @@ def whatif(
     axis: int | None = None,
     region: int | None = None,
     seed: int = 0,
+    window: int | None = None,
 ) -> WhatIf:
-    """Re-run recorded search `search_index` (0-based, in record order) with changed settings."""
+    """Re-run recorded search `search_index` (0-based, in record order) with changed settings.
+
+    window: pool the last `window` batches of the search's convergence window (1: its own batch
+    alone), as far as the record holds them (--record-batches all holds every batch;
+    searches only those the recorded search pooled); default: the recorded run's."""
     searches = run.searches
     if not 0 <= search_index < len(searches):
         raise IndexError(f"search {search_index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
@@ -95,30 +108,49 @@ def whatif(
             raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
     settings = replace(s.settings, alpha=alpha, test=split_test or s.settings.test,
                        correction=correction or s.settings.correction)
+    window = c.split_window if window is None else window
+    if window < 1:
+        raise ValueError(f"split window must be >= 1; got {window}")
+    pool, note = None, ""
+    if window > 1:
+        earlier = run.held_window(k, window)
+        start = run.window_start(k)
+        wanted = k - max(start, k - window + 1)
+        if len(earlier) < wanted:
+            note = (f"window {window} asks for iterations {k - wanted}..{k}; the record holds the batches of "
+                    f"{k - len(earlier)}..{k} only")
+        elif wanted < window - 1:
+            note = f"the search's convergence window holds iterations {start}..{k} only ({wanted + 1} batches)"
+        pool = pool_window(policy, k, batch, earlier, window, c.split_ess_floor, c.gamma, c.estimator, c.baseline,
+                           s.settings.baseline_form)
+        settings = replace(settings, window=window, ess_floor=c.split_ess_floor)
+    else:
+        settings = replace(settings, window=1)
     in_region = region_steps(batch, region)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
     same_place = region == s.result.region and axis == s.result.axis
     if all_states:
         steps = np.argwhere(in_region).astype(np.int64)
-        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
+        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings, pool)
         label = f"all {len(steps)} visited states in the region"
     elif grid is not None:
         x = batch.states[:, :-1, axis][in_region]
         thresholds = np.linspace(x.min(), x.max(), grid + 1)[:-1] if len(x) else np.zeros(0)
-        result = evaluate_thresholds(batch, grad, region, p, axis, thresholds, settings)
+        result = evaluate_thresholds(batch, grad, region, p, axis, thresholds, settings, pool=pool)
         label = f"grid of {grid} thresholds over the visited range"
     elif candidates is not None or not same_place:
         count = s.settings.candidates if candidates is None else candidates
         steps = sample_candidates(in_region, c.gamma, count, rng)
-        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings)
+        result = evaluate_candidates(batch, grad, region, p, axis, steps, settings, pool)
         label = f"{count} candidates sampled with seed {seed}"
     else:
-        result = evaluate_candidates(batch, grad, region, p, axis, s.result.candidate_steps, settings)
+        result = evaluate_candidates(batch, grad, region, p, axis, s.result.candidate_steps, settings, pool)
         label = "the recorded candidates"
     same = label == "the recorded candidates"
     flips = np.flatnonzero(result.test.valid != s.result.test.valid) if same else np.zeros(0, dtype=np.int64)
+    pooled = () if pool is None else tuple(int(j) for j in pool.info.iterations)
     return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same, s.settings.min_angles,
-                  settings.test, settings.correction, s.settings.test, s.settings.correction)
+                  settings.test, settings.correction, s.settings.test, s.settings.correction, window, pooled, note)
 
 
 def plot_whatif(w: WhatIf, path) -> None:

@@ -79,6 +79,18 @@ def record_run(config, path) -> ListRecorder:
     return live
 
 
+def record_config(config: dict, path: Path, **options) -> Path:
+    """Train Config(**config) into the record `path` (McapRecorder options: record_batches, ...)."""
+    from gaps import Config  # noqa: PLC0415
+
+    rec = McapRecorder(path, command_line=["test"], **options)
+    try:
+        train(Config(**config), rec)
+    finally:
+        rec.close()
+    return path
+
+
 def wait_for_iterations(path: Path, n: int, timeout: float = 60.0) -> int:
     """Poll the record another process is writing until it reads `n` complete iterations."""
     deadline = time.monotonic() + timeout

@@ -67,7 +67,8 @@ def test_independent_read_with_plain_mcap_and_protobuf(lqr2d_run):
         reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
         summary = reader.get_summary()
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert topics == {t: f"gaps.record.v1.{kind}" for t, kind in TOPICS.items()}
+        # (/split/batch: only pooled searches of a run with --record-batches searches write it)
+        assert topics == {t: f"gaps.record.v1.{kind}" for t, kind in TOPICS.items() if t != "/split/batch"}
         assert all(s.encoding == "protobuf" for s in summary.schemas.values())
         counts: dict[str, int] = {}
         first_states = None

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from conftest import assert_identical
+from conftest import assert_identical, record_config
 
 from gaps import Config, TrainingDiverged, train
 from gaps.events import IterationDone, RunEvaluated, RunFinished
@@ -50,13 +50,7 @@ SWIMMER = dict(env="swimmer", algo="gaps", iterations=8, batch=8, horizon=30, ma
                expansion_retries=3, eval_episodes=8, threads=1)
 
 
-def record(config: dict, path: Path, **options) -> Path:
-    rec = McapRecorder(path, command_line=["test"], **options)
-    try:
-        train(Config(**config), rec)
-    finally:
-        rec.close()
-    return path
+record = record_config
 
 
 def chunk_ends(path: Path) -> dict[int, int]:
@@ -130,6 +124,29 @@ def test_records_without_every_batch_resume_exactly(mode, tmp_path):
     ends = chunk_ends(full)
     for k in (100, 156):  # 156: a split; its batch is the tail's, when recorded
         cut = cut_copy(full, ends[k], tmp_path / f"c{k}.mcap")
+        resume(cut)
+        assert_identical(cut, full)
+
+
+POOLED = dict(env="lqr1d", algo="gaps", iterations=90, optimizer="adam", step_size=0.01, split_test="inner-product",
+              split_window=10, max_splits=5, expansion_retries=20, max_epoch_iterations=14, seed=4, eval_episodes=50)
+
+
+@pytest.mark.parametrize("mode", ["all", "searches", "none"])
+def test_pooled_searches_resume_exactly(mode, tmp_path):
+    """--split-window 10: a cut anywhere in a convergence window (the batches the next pooled search
+    will use are drawn again from their seed streams), right before and right after an attempt, and
+    inside an attempt's chunk; with every --record-batches mode (searches: the continued record
+    keeps the window's batches on /split/batch as the uninterrupted one did)."""
+    full = record(POOLED, tmp_path / "full.mcap", record_batches=mode)
+    with open_run(full) as run:
+        attempts = sorted({s.iteration for s in run.searches})
+    assert len(attempts) >= 3
+    ends = chunk_ends(full)
+    cuts = [ends[attempts[0] - 1], ends[attempts[0] - 5], ends[attempts[1]], ends[attempts[1] - 1] + 40,
+            ends[attempts[2] - 2]]
+    for i, at in enumerate(cuts):
+        cut = cut_copy(full, at, tmp_path / f"cut{i}.mcap")
         resume(cut)
         assert_identical(cut, full)
 
