@@ -14,7 +14,9 @@ estimate is the same either way and is subtracted (`gradient only`).
 
 Measured side by side: the two are alternated round by round (medians of R calls per round,
 median over rounds), so machine load affects both alike. Target: pooled <= 3x the single search.
-Also printed for scale: the same for Minigolf (preset, N=100, H=200, the first attempt of a run).
+The search timed is the run's first whose pool holds all 10 batches. Also printed for scale: the
+single-batch search on one batch of K N = 1000 trajectories (what the pooled search's work grows
+like), and the same figures for Minigolf (preset with retries, N=100, H=200).
 """
 
 from __future__ import annotations
@@ -31,30 +33,40 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gaps import Config, ListRecorder, train  # noqa: E402
-from gaps.events import IterationDone, RunStarted, SplitSearched  # noqa: E402
+from gaps.envs import make_env  # noqa: E402
+from gaps.events import IterationDone, RunStarted, SplitApplied, SplitSearched  # noqa: E402
+from gaps.rollout import rollout  # noqa: E402
 from gaps.gpomdp import estimate_gradient  # noqa: E402
 from gaps.pooling import WindowBatch, pool_window  # noqa: E402
-from gaps.split_search import evaluate_candidates  # noqa: E402
-from gaps.train import split_test_settings  # noqa: E402
+from gaps.split_search import evaluate_candidates, evaluate_thresholds  # noqa: E402
+from gaps.train import ROLLOUT_STREAM, iteration_rng, split_test_settings  # noqa: E402
 from replay.run import rebuild_policy  # noqa: E402
 
 TARGET = 3.0
 
 
 def first_attempt(config: Config):
-    """The events of a run up to its first split search: (its search, the window's IterationDone)."""
+    """The first split search of a run whose pool holds all K batches, and what it ran on:
+    (config, search, the pooled iterations' IterationDone, the searching policy)."""
     config = config.resolved()
-    live = ListRecorder()
+
+    def full(s):
+        return len(s.result.pool.iterations) == config.split_window
+
     for iterations in (30, 100, 300, 1000):
         live = ListRecorder()
         train(Config(**{**config.to_dict(), "iterations": iterations, "eval_episodes": 0}), live)
-        if live.of(SplitSearched):
+        if any(full(s) for s in live.of(SplitSearched)):
             break
-    search = live.of(SplitSearched)[0]
+    search = next(s for s in live.of(SplitSearched) if full(s))
     done = {e.iteration: e for e in live.of(IterationDone)}
     window = [done[j] for j in search.result.pool.iterations]
-    started = live.of(RunStarted)[0]  # (the first attempt is in the first epoch: the initial partition)
-    return config, search, window, rebuild_policy(started, window[-1].params_before, started.partition)
+    started = live.of(RunStarted)[0]
+    partition = started.partition
+    for e in live.events:  # the partition of the searching iteration's epoch
+        if isinstance(e, SplitApplied) and e.iteration < search.iteration:
+            partition = e.partition
+    return config, search, window, rebuild_policy(started, window[-1].params_before, partition)
 
 
 def timed(fn, calls: int) -> float:
@@ -86,16 +98,32 @@ def measure(name: str, config: Config, repeats: int, rounds: int) -> float:
                            c.baseline, settings.baseline_form)
         evaluate_candidates(b, gradient(), r.region, p, r.axis, r.candidate_steps, settings, pool)
 
-    for fn in (gradient, single, pooled):
+    # For scale: one batch as large as the pool, drawn by the searching policy, same candidate thresholds.
+    env = make_env(c.env, threads=1)
+    big = rollout(env, policy, c.batch * c.split_window, c.horizon, iteration_rng(c.seed + 1, own.iteration, ROLLOUT_STREAM))
+    big_scores = policy.step_scores(big.states[:, :-1], big.actions, big.regions)
+    thresholds = b.states[r.candidate_steps[:, 0], r.candidate_steps[:, 1], r.axis]
+
+    def big_gradient():
+        return estimate_gradient(big_scores, big.rewards, big.alive, c.gamma, c.estimator, c.baseline,
+                                 settings.baseline_form)
+
+    def big_single():
+        evaluate_thresholds(big, big_gradient(), r.region, p, r.axis, thresholds, settings)
+
+    for fn in (gradient, single, pooled, big_gradient, big_single):
         fn()  # warm-up (imports, caches)
-    rows = {"gradient only": [], "single batch": [], "pooled": []}
+    rows = {"gradient only": [], "single batch": [], "pooled": [], "big gradient": [], "big single": []}
     for _ in range(rounds):
         rows["gradient only"].append(timed(gradient, repeats))
         rows["single batch"].append(timed(single, repeats))
         rows["pooled"].append(timed(pooled, repeats))
+        rows["big gradient"].append(timed(big_gradient, repeats))
+        rows["big single"].append(timed(big_single, repeats))
     base = statistics.median(rows["gradient only"])
     t_single = statistics.median(rows["single batch"]) - base
     t_pooled = statistics.median(rows["pooled"]) - base
+    t_big = statistics.median(rows["big single"]) - statistics.median(rows["big gradient"])
     ratios = [(q - g) / (s - g) for g, s, q in zip(rows["gradient only"], rows["single batch"], rows["pooled"])]
     ratio = t_pooled / t_single
     print(f"\n{name}: search at iteration {own.iteration}, {len(r.thresholds)} candidates, pooled iterations "
@@ -105,6 +133,8 @@ def measure(name: str, config: Config, repeats: int, rounds: int) -> float:
     print(f"   single-batch search              {t_single * 1e3:7.3f} ms   (anchor)")
     print(f"   pooled search, K = {c.split_window:<3d}          {t_pooled * 1e3:7.3f} ms   x{ratio:.2f} "
           f"(rounds x{min(ratios):.2f}-x{max(ratios):.2f}); target <= x{TARGET:g}: {'met' if ratio <= TARGET else 'NOT met'}")
+    print(f"   for scale: one batch of N = {big.n}     {t_big * 1e3:7.3f} ms   x{t_big / t_single:.2f} "
+          f"(the same search on as many trajectories, no weights)")
     return ratio
 
 
@@ -117,7 +147,8 @@ def main() -> None:
     common = dict(algo="gaps", split_test="inner-product", split_window=10, seed=0)
     measure("lqr1d, N=100, H=10 (Adam 0.01)", Config(env="lqr1d", optimizer="adam", step_size=0.01, **common),
             args.repeats, args.rounds)
-    measure("minigolf preset, N=100, H=200", Config(env="minigolf", **common), max(5, args.repeats // 10), args.rounds)
+    measure("minigolf preset with retries, N=100, H=200", Config(env="minigolf", expansion_retries=100, **common),
+            max(5, args.repeats // 10), args.rounds)
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
 
 

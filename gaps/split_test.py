@@ -235,6 +235,10 @@ def _angle_terms(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     n = usable.sum(axis=1)
     cos = np.where(usable, np.cos(angles), 0.0)
     sin = np.where(usable, np.sin(angles), 0.0)
+    at_pi = angles == np.pi
+    if not (usable & ~at_pi & (angles != 0.0)).any():  # 1-D actions: every angle is 0 or pi
+        n_pi = at_pi.sum(axis=1)
+        return n, cos, sin, (n > 0) & ((n_pi == 0) | (n_pi == n))
     equal = (n > 0) & (np.nanmax(np.where(usable, angles, -np.inf), axis=1, initial=-np.inf)
                        == np.nanmin(np.where(usable, angles, np.inf), axis=1, initial=np.inf))
     return n, cos, sin, equal
@@ -353,18 +357,28 @@ def inner_product_test(left: np.ndarray, right: np.ndarray, zero_left: np.ndarra
     """
     from scipy.special import ndtr  # noqa: PLC0415 (imported by the searches only, see chi2_1_upper)
 
-    left = np.where(zero_left[..., None], 0.0, left)
-    right = np.where(zero_right[..., None], 0.0, right)
     n = left.shape[1]
-    sum_l = left.sum(axis=1)  # (K, P)
-    d = np.einsum("knp,knp->kn", left, right)
-    l_dot_sum_r = np.einsum("kp,knp->kn", sum_l, right)  # <L, g_r_i>
-    if signs is None:
-        sum_r, sum_d, flip = right.sum(axis=1), d.sum(axis=1), 1.0
-    else:  # sums over i of signs * (g_r_i, D_i): matrix products over the trajectories
-        sum_r, sum_d, flip = np.einsum("dn,knp->dkp", signs, right), signs @ d.T, signs[:, None, :]
-    total = np.einsum("...kp,kp->...k", sum_r, sum_l)
-    r_dot_l = np.einsum("knp,...kp->...kn", left, sum_r)  # <g_l_i, R>
+    if left.shape[-1] == 1 and signs is None:  # scalars: the same products and sums without einsum's loops
+        l, r = np.where(zero_left, 0.0, left[..., 0]), np.where(zero_right, 0.0, right[..., 0])
+        sum_l, sum_r = l.sum(axis=1), r.sum(axis=1)
+        # (+ 0.0: einsum accumulates from +0.0, so its sum of one product turns -0.0 into 0.0)
+        d = l * r + 0.0
+        l_dot_sum_r = sum_l[:, None] * r + 0.0
+        sum_d, flip = d.sum(axis=1), 1.0
+        total = sum_r * sum_l + 0.0
+        r_dot_l = l * sum_r[:, None] + 0.0
+    else:
+        left = np.where(zero_left[..., None], 0.0, left)
+        right = np.where(zero_right[..., None], 0.0, right)
+        sum_l = left.sum(axis=1)  # (K, P)
+        d = np.einsum("knp,knp->kn", left, right)
+        l_dot_sum_r = np.einsum("kp,knp->kn", sum_l, right)  # <L, g_r_i>
+        if signs is None:
+            sum_r, sum_d, flip = right.sum(axis=1), d.sum(axis=1), 1.0
+        else:  # sums over i of signs * (g_r_i, D_i): matrix products over the trajectories
+            sum_r, sum_d, flip = np.einsum("dn,knp->dkp", signs, right), signs @ d.T, signs[:, None, :]
+        total = np.einsum("...kp,kp->...k", sum_r, sum_l)
+        r_dot_l = np.einsum("knp,...kp->...kn", left, sum_r)  # <g_l_i, R>
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (total - sum_d) / (n * (n - 1.0))
         loo = (total[..., None] - r_dot_l - flip * (l_dot_sum_r - 2.0 * d) - sum_d[..., None]) / ((n - 1.0) * (n - 2.0))
