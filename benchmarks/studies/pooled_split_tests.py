@@ -48,7 +48,7 @@ from replay.calibrate import calibrate  # noqa: E402
 from replay.truth import search_truth  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from split_tests import _fmt, _seeds, truth_subset  # noqa: E402
+from split_tests import _fmt, _seeds, calibration_figures, power_figures, truth_subset  # noqa: E402
 
 ENVS = {  # the issue's target settings
     "lqr1d": dict(env="lqr1d", optimizer="adam", step_size=0.01, iterations=2000, max_splits=15),
@@ -169,20 +169,10 @@ def cmd_report(args) -> int:
             rs = [r for r in rows if r["env"] == env and r["window"] == w]
             if not rs:
                 continue
-            cal = [r["calibrate"] for r in rs]
-            tested = sum(c["candidates_tested"] for c in cal)
-            valid = sum(c["valid"] for c in cal)
-            null_valid = sum(c["null_valid_rate"] * c["candidates_tested"] for c in cal if c["candidates_tested"])
-            searches = sum(c["searches"] for c in cal)
-            rates = [x for r in rs for x in r["calibrate_null_search_rates"]]
-            observed = sum(c["searches_with_valid"] for c in cal)
-            expected = sum(c["null_expected"] for c in cal)
-            sd = np.sqrt(sum(c["null_sd"] ** 2 for c in cal))
-            z = (observed - expected) / sd if sd > 0 else float("nan")
-            print(f"| {env} | {w} | {tested} | {_fmt(valid / tested if tested else None, '.4f')} | "
-                  f"{_fmt(null_valid / tested if tested else None, '.4f')} | {searches} | "
-                  f"{_fmt(float(np.mean(rates)) if rates else None)} / {_fmt(max(rates) if rates else None)} | "
-                  f"{observed} / {expected:.1f} ({_fmt(z, '+.2f')}) |")
+            f = calibration_figures(rs)
+            print(f"| {env} | {w} | {f['tested']} | {_fmt(f['valid_rate'], '.4f')} | {_fmt(f['null_valid_rate'], '.4f')} | "
+                  f"{f['searches']} | {_fmt(f['null_search_rate'])} / {_fmt(f['null_search_rate_max'])} | "
+                  f"{f['observed']} / {f['expected']:.1f} ({_fmt(f['z'], '+.2f')}) |")
     print("\nThe pools of the runs' searches: how many batches they pooled (of those the window held), the "
           "effective sample size as a fraction of the pooled trajectories, and how often the ESS floor (0.5) "
           "shortened a pool.\n")
@@ -212,19 +202,11 @@ def cmd_report(args) -> int:
         searches = [s for r in rows if r["env"] == env for s in r["truth"]]
         if not searches:
             continue
-        opp = np.concatenate([np.array(s["opposite"]) for s in searches])
-        yes, no = opp == "yes", opp == "no"
-        has_opp = [("yes" in s["opposite"]) for s in searches]
         for w in windows:
-            key = str(w)
-            valid = np.concatenate([np.array(s["decisions"][key], dtype=bool) for s in searches])
-            found = [any(s["decisions"][key]) for s in searches]
-            precision = valid[yes].sum() / valid.sum() if valid.any() else None
-            pooled = np.median([s["pooled"][key] for s in searches])
-            print(f"| {env} | {w} | {len(searches)} | {pooled:.0f} | {int(yes.sum())} / {int(no.sum())} / "
-                  f"{int((opp == 'undetermined').sum())} | {_fmt(valid[yes].mean() if yes.any() else None)} | "
-                  f"{_fmt(valid[no].mean() if no.any() else None)} | "
-                  f"{sum(f and h for f, h in zip(found, has_opp))} of {sum(has_opp)} | {_fmt(precision)} |")
+            f = power_figures(searches, str(w))
+            pooled = np.median([s["pooled"][str(w)] for s in searches])
+            print(f"| {env} | {w} | {len(searches)} | {pooled:.0f} | {f['counts']} | {_fmt(f['power'])} | "
+                  f"{_fmt(f['false_valid'])} | {f['found']} | {_fmt(f['precision'])} |")
     print("\n### (c) Final J with the paper's stop rule (recorded evaluation, 10000 fresh episodes) and parameters\n")
     for env in envs:
         best = next((r.get("J_best_linear") for r in rows if r["env"] == env and "J_best_linear" in r), None)

@@ -180,6 +180,36 @@ def _fmt(x, spec=".3f") -> str:
     return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
 
+def calibration_figures(rs: list[dict]) -> dict:
+    """The calibration figures of a group of runs' `calibrate` summaries, pooled."""
+    cal = [r["calibrate"] for r in rs]
+    tested = sum(c["candidates_tested"] for c in cal)
+    valid = sum(c["valid"] for c in cal)
+    null_valid = sum(c["null_valid_rate"] * c["candidates_tested"] for c in cal if c["candidates_tested"])
+    rates = [x for r in rs for x in r["calibrate_null_search_rates"]]
+    observed = sum(c["searches_with_valid"] for c in cal)
+    expected = sum(c["null_expected"] for c in cal)
+    sd = np.sqrt(sum(c["null_sd"] ** 2 for c in cal))
+    return {"tested": tested, "valid_rate": valid / tested if tested else None,
+            "null_valid_rate": null_valid / tested if tested else None, "searches": sum(c["searches"] for c in cal),
+            "null_search_rate": float(np.mean(rates)) if rates else None,
+            "null_search_rate_max": max(rates) if rates else None, "observed": observed, "expected": expected,
+            "z": (observed - expected) / sd if sd > 0 else float("nan")}
+
+
+def power_figures(searches: list[dict], key: str) -> dict:
+    """Power, false valid rate, searches found and precision of decisions `key` on truth searches."""
+    opp = np.concatenate([np.array(s["opposite"]) for s in searches])
+    valid = np.concatenate([np.array(s["decisions"][key], dtype=bool) for s in searches])
+    yes, no = opp == "yes", opp == "no"
+    found = [any(s["decisions"][key]) for s in searches]
+    has_opp = [("yes" in s["opposite"]) for s in searches]
+    return {"counts": f"{int(yes.sum())} / {int(no.sum())} / {int((opp == 'undetermined').sum())}",
+            "power": valid[yes].mean() if yes.any() else None, "false_valid": valid[no].mean() if no.any() else None,
+            "found": f"{sum(f and h for f, h in zip(found, has_opp))} of {sum(has_opp)}",
+            "precision": valid[yes].sum() / valid.sum() if valid.any() else None}
+
+
 def cmd_report(args) -> int:
     rows = _load(Path(args.out))
     if not rows:
@@ -198,19 +228,10 @@ def cmd_report(args) -> int:
             rs = [r for r in rows if r["env"] == env and (r["test"], r["correction"]) == (test, correction)]
             if not rs:
                 continue
-            cal = [r["calibrate"] for r in rs]
-            tested = sum(c["candidates_tested"] for c in cal)
-            valid = sum(c["valid"] for c in cal)
-            null_valid = sum(c["null_valid_rate"] * c["candidates_tested"] for c in cal if c["candidates_tested"])
-            searches = sum(c["searches"] for c in cal)
-            rates = [x for r in rs for x in r["calibrate_null_search_rates"]]
-            observed = sum(c["searches_with_valid"] for c in cal)
-            expected = sum(c["null_expected"] for c in cal)
-            sd = np.sqrt(sum(c["null_sd"] ** 2 for c in cal))
-            z = (observed - expected) / sd if sd > 0 else float("nan")
-            print(f"| {env} | {test}/{correction} | {tested} | {_fmt(valid / tested if tested else None, '.4f')} | "
-                  f"{_fmt(null_valid / tested if tested else None, '.4f')} | {searches} | "
-                  f"{_fmt(float(np.mean(rates)) if rates else None)} | {observed} / {expected:.1f} ({_fmt(z, '+.2f')}) |")
+            f = calibration_figures(rs)
+            print(f"| {env} | {test}/{correction} | {f['tested']} | {_fmt(f['valid_rate'], '.4f')} | "
+                  f"{_fmt(f['null_valid_rate'], '.4f')} | {f['searches']} | {_fmt(f['null_search_rate'])} | "
+                  f"{f['observed']} / {f['expected']:.1f} ({_fmt(f['z'], '+.2f')}) |")
     print("\n## (b) Power against truth (fresh episodes) on the recorded searches\n")
     print("Every test re-decided on the same truth-evaluated searches (all runs of the env): P(valid | truly "
           "opposite), P(valid | truly not opposite), searches with a valid candidate among those with a truly "
@@ -221,19 +242,11 @@ def cmd_report(args) -> int:
         searches = [s for r in rows if r["env"] == env for s in r["truth"]]
         if not searches:
             continue
-        opp = np.concatenate([np.array(s["opposite"]) for s in searches])
         for test, correction in TESTS:
             key = f"{test}/{correction}"
-            valid = np.concatenate([np.array(s["decisions"][key], dtype=bool) for s in searches])
-            yes, no = opp == "yes", opp == "no"
-            found = [any(s["decisions"][key]) for s in searches]
-            has_opp = [("yes" in s["opposite"]) for s in searches]
-            precision = valid[yes].sum() / valid.sum() if valid.any() else None
-            print(f"| {env} | {key} | {len(searches)} | {int(yes.sum())} / {int(no.sum())} / "
-                  f"{int((opp == 'undetermined').sum())} | {_fmt(valid[yes].mean() if yes.any() else None)} | "
-                  f"{_fmt(valid[no].mean() if no.any() else None)} | "
-                  f"{sum(f and h for f, h in zip(found, has_opp))} of {sum(has_opp)} | "
-                  f"{_fmt(precision)} |")
+            f = power_figures(searches, key)
+            print(f"| {env} | {key} | {len(searches)} | {f['counts']} | {_fmt(f['power'])} | {_fmt(f['false_valid'])} | "
+                  f"{f['found']} | {_fmt(f['precision'])} |")
     print("\nThe recorded choices (each run's own test and the paper's selection by ||g_l|| + ||g_r||): true "
           "improvement rank of the chosen candidate among its search's candidates.\n")
     print("| env | test | chosen | rank 1 | within CI of the best | median rank |")
