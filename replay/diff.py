@@ -114,6 +114,9 @@ def message_fields(msg, where: str = "") -> dict:
         value = getattr(msg, f.name)
         name = f"{where}{f.name}"
         repeated = f.is_repeated
+        if f.message_type is not None and not repeated and not msg.HasField(f.name):
+            out[f.name] = None  # a field this message does not carry (e.g. an older record's)
+            continue
         if f.message_type is not None and f.message_type.name == "Array":
             out[f.name] = decode_array(value, name) if not repeated else [decode_array(v, name) for v in value]
         elif f.message_type is not None and f.message_type.name == "NamedArray":
