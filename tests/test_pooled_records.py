@@ -17,6 +17,7 @@ from gaps.split_test import decide
 from replay.calibrate import calibrate, null_valid_counts, search_gradients
 from replay.cli import main
 from replay.recheck import check_attempt, convergence_window
+from replay.rounding import RoundingSummary
 from replay.truth import truth
 
 POOLED = dict(env="lqr1d", algo="gaps", iterations=90, optimizer="adam", step_size=0.01, split_test="inner-product",
@@ -83,9 +84,10 @@ def test_recheck_sees_a_wrong_pool(records):
         pool = replace(s.result.pool, log_weights=s.result.pool.log_weights + 1e-12)
         wrong = replace(s, result=replace(s.result, pool=pool))
         found, _, _ = check_attempt(run.started, run.recompute(k), [wrong], None, window)
-        assert any("pool.log_weights" in f for f in found), found
+        assert any("pool.log_weights" in f.path for f in found), found
+        assert not RoundingSummary.of(found).within()  # far beyond rounding
         shorter, _, _ = check_attempt(run.started, run.recompute(k), [s], None, window[1:])
-        assert any("pool.iterations" in f for f in shorter), shorter
+        assert any("pool.iterations" in f.path and f.kind == "decision" for f in shorter), shorter
 
 
 def test_whatif_with_another_window(records):
