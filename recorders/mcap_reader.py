@@ -2,7 +2,9 @@
 
 Reads the file front to back with CRC checks, so it works on a complete file and on one cut
 short by a crash (no summary, no footer): every record before the cut is used, and an
-iteration counts only when all of its messages were read. Nothing is unpickled or evaluated;
+iteration counts only when all of its messages were read. A file is cut only where its damage
+is at its end (its last record is incomplete); damage before the end (a failed CRC, a record
+whose type or length contradicts the file) is an error naming what and where (`iter_records`). Nothing is unpickled or evaluated;
 arrays are validated before they are allocated (`recorders.schema.decode_array`).
 """
 
@@ -12,6 +14,7 @@ import io
 import os
 import stat
 import struct
+import typing
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,11 +23,12 @@ import lz4.frame
 import zstandard
 from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
+                          MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.stream_reader import CRCValidationError
 
 from gaps.events import Event, IterationDone, RunStarted
 
@@ -126,6 +130,12 @@ def _chunk_records(chunk: Chunk, where: str) -> list:
     Our writer always stores chunk CRCs, so a chunk without one is refused too: a zero CRC
     would silently turn the check off.
     """
+    return _chunk_contents(chunk, where)[0]
+
+
+def _chunk_contents(chunk: Chunk, where: str) -> tuple[list, dict[int, list[tuple[int, int]]]]:
+    """`_chunk_records`, and the message index the chunk's messages imply (channel -> [(log time,
+    offset in the uncompressed chunk)]), which the MessageIndex records after it must repeat."""
     if chunk.uncompressed_size > MAX_CHUNK_BYTES:
         raise FormatError(f"{where}: chunk declares {chunk.uncompressed_size} bytes uncompressed "
                           f"(limit {MAX_CHUNK_BYTES})")
@@ -134,32 +144,190 @@ def _chunk_records(chunk: Chunk, where: str) -> list:
     if chunk.uncompressed_crc == 0:
         raise FormatError(f"{where}: chunk without CRC")
     data = _decompress(chunk, where)
-    stream, records = ReadDataStream(io.BytesIO(data)), []
+    stream, records, index = ReadDataStream(io.BytesIO(data)), [], {}
     try:
         while stream.count < len(data):
+            at = stream.count
             opcode, length = stream.read1(), stream.read8()
             if opcode == Opcode.CHANNEL:
                 records.append(Channel.read(stream))
             elif opcode == Opcode.MESSAGE:
-                records.append(Message.read(stream, length))
+                message = Message.read(stream, length)
+                records.append(message)
+                index.setdefault(message.channel_id, []).append((message.log_time, at))
             elif opcode == Opcode.SCHEMA:
                 records.append(Schema.read(stream))
             else:
                 stream.read(length)  # a record type this reader does not use
     except (EndOfFile, struct.error, UnicodeDecodeError) as e:
         raise FormatError(f"{where}: malformed records inside the chunk ({type(e).__name__})") from None
-    return records
+    return records, index
+
+
+class RecordCut(EndOfFile):
+    """The file ends inside its last record, or after a whole record but before the footer: what
+    a crash, kill -9 or a full disk leaves. Every record before it was read and is intact."""
+
+
+class DamagedRecord(FormatError):
+    """Damage before the end of the file (a failed CRC, a record whose length, type or contents
+    contradict the file): the file is not merely cut short. The message says what and where."""
+
+
+_RECORD_TYPES = {
+    Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
+    Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk, Opcode.MESSAGE_INDEX: MessageIndex, Opcode.CHUNK_INDEX: ChunkIndex,
+    Opcode.ATTACHMENT: Attachment, Opcode.ATTACHMENT_INDEX: AttachmentIndex, Opcode.STATISTICS: Statistics,
+    Opcode.METADATA: Metadata, Opcode.METADATA_INDEX: MetadataIndex, Opcode.SUMMARY_OFFSET: SummaryOffset,
+    Opcode.DATA_END: DataEnd,
+}
+_DATA_SECTION = {Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX,
+                 Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END}
+_SUMMARY_SECTION = {Opcode.SCHEMA, Opcode.CHANNEL, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.STATISTICS,
+                    Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.FOOTER}
+_FIXED_LENGTH = {Opcode.DATA_END: 4, Opcode.FOOTER: 20}
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression name length
+
+
+class _ExactStream(ReadDataStream):
+    """mcap's ReadDataStream returns short reads silently; a record parsed from its own bytes
+    must never run short."""
+
+    def read(self, length: int) -> bytes:
+        data = super().read(length)
+        if len(data) != length:
+            raise EndOfFile()
+        return data
+
+
+def _name(opcode: int) -> str:
+    return _RECORD_TYPES[opcode].__name__ if opcode in _RECORD_TYPES else f"unknown record type 0x{opcode:02x}"
+
+
+def _parse(opcode: int, body: bytes, where: str):
+    stream = _ExactStream(io.BytesIO(body))
+    try:
+        kind = _RECORD_TYPES[opcode]
+        record = kind.read(stream, len(body)) if opcode == Opcode.MESSAGE else kind.read(stream)
+    except UnicodeDecodeError:
+        raise DamagedRecord(f"{where}: a text field that is not UTF-8") from None
+    except (McapError, struct.error, ValueError, OverflowError, MemoryError) as e:
+        raise DamagedRecord(f"{where}: its contents do not fit its length ({type(e).__name__})") from None
+    if stream.count != len(body):
+        raise DamagedRecord(f"{where}: its length says {len(body)} bytes, its contents take {stream.count}")
+    return record
+
+
+def _check_cut_record(opcode: int, length: int, head: bytes, where: str) -> None:
+    """The record at `where` claims `length` bytes and the file ends first: a record cut by a
+    crash, unless the part that is there contradicts its length (a damaged length field)."""
+    if opcode in _FIXED_LENGTH and length != _FIXED_LENGTH[opcode]:
+        raise DamagedRecord(f"{where}: its length field says {length} bytes (a {_name(opcode)} has "
+                            f"{_FIXED_LENGTH[opcode]})")
+    def contradicts(expected: int) -> typing.NoReturn:
+        raise DamagedRecord(f"{where}: its length field says {length} bytes, its contents {expected}")
+    if opcode == Opcode.CHUNK and len(head) >= _CHUNK_HEAD.size:
+        start, end, size, _, name_length = _CHUNK_HEAD.unpack_from(head)
+        if name_length > 16 or size > MAX_CHUNK_BYTES or start > end:
+            raise DamagedRecord(f"{where}: its head is damaged")
+        at = _CHUNK_HEAD.size + name_length
+        if len(head) >= at and head[_CHUNK_HEAD.size:at] not in (b"", b"zstd", b"lz4"):
+            raise DamagedRecord(f"{where}: unknown compression {head[_CHUNK_HEAD.size:at][:16]!r}")
+        if len(head) >= at + 8:
+            expected = at + 8 + struct.unpack_from("<Q", head, at)[0]
+            if expected != length:
+                contradicts(expected)
+    elif opcode == Opcode.MESSAGE_INDEX and len(head) >= 6:
+        records_length = struct.unpack_from("<I", head, 2)[0]
+        if records_length % 16 or 6 + records_length != length:
+            contradicts(6 + records_length)
+    elif opcode == Opcode.METADATA and len(head) >= 4:
+        name_length = struct.unpack_from("<I", head)[0]
+        if 8 + name_length > length:
+            contradicts(8 + name_length)
+        if len(head) >= 8 + name_length:
+            expected = 8 + name_length + struct.unpack_from("<I", head, 4 + name_length)[0]
+            if expected != length:
+                contradicts(expected)
 
 
 def iter_records(stream):
-    """Every record of the stream in file order, chunks opened (CRC-checked) in place."""
-    limit = min(RECORD_SIZE_LIMIT, os.fstat(stream.fileno()).st_size)  # no record is larger than its file
-    reader = StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=limit)
-    for record in reader.records:
-        if isinstance(record, Chunk):
-            yield from _chunk_records(record, "chunk")
-        else:
-            yield record
+    """Every record of the stream in file order, chunks opened (CRC-checked) in place.
+
+    Reads strictly, so that damage is never taken for a cut: a record must parse to exactly its
+    length, be of a type and in a section where MCAP puts it, and a chunk's message index must
+    be the one its messages imply; the CRCs of every chunk and of the data section are checked.
+    A file that ends inside its last record (or without a footer) raises `RecordCut` after the
+    records before it -- unless the part of the last record that is there contradicts its
+    length; anything else wrong raises `DamagedRecord`, naming what and where."""
+    size = os.fstat(stream.fileno()).st_size
+    stream.seek(0)
+    magic = stream.read(len(MAGIC))
+    if magic != MAGIC:
+        raise DamagedRecord("not an MCAP file (no magic at its start)")
+    offset, crc, section = len(MAGIC), zlib.crc32(magic), "start"
+    chunk_index: dict[int, list] = {}  # the message index the last chunk implies, per channel not yet seen
+    chunk_at = 0
+    while True:
+        left = size - offset
+        where = f"the record at offset {offset}"
+        if left == 0:
+            raise RecordCut(f"the file ends at offset {offset} without a footer")
+        head = stream.read(min(9, left))
+        opcode = head[0]
+        where = f"the {_name(opcode)} record at offset {offset}"
+        if opcode not in _RECORD_TYPES:
+            raise DamagedRecord(f"{where}: not an MCAP record (a damaged record type or length before it)")
+        allowed = {Opcode.HEADER} if section == "start" else (_DATA_SECTION if section == "data" else _SUMMARY_SECTION)
+        if opcode not in allowed:
+            raise DamagedRecord(f"{where}: out of place in the {section} section of the file")
+        if len(head) < 9:
+            raise RecordCut(f"the file ends inside {where}")
+        length = struct.unpack_from("<Q", head, 1)[0]
+        if length > left - 9:
+            _check_cut_record(opcode, length, stream.read(min(left - 9, 1024)), where)
+            raise RecordCut(f"the file ends inside {where} ({left - 9} of its {length} bytes)")
+        if length > RECORD_SIZE_LIMIT:
+            raise DamagedRecord(f"{where}: declares {length} bytes (limit {RECORD_SIZE_LIMIT})")
+        body = stream.read(length)
+        data_crc = crc  # of every byte before this record (the data section's, at DataEnd)
+        if section != "summary":
+            crc = zlib.crc32(body, zlib.crc32(head, crc))
+        record = _parse(opcode, body, where)
+        offset += 9 + length
+        section = "data" if section == "start" else section
+        if opcode == Opcode.CHUNK:
+            try:
+                records, chunk_index = _chunk_contents(record, f"the chunk at offset {offset - 9 - length}")
+            except CRCValidationError:
+                raise DamagedRecord(f"CRC check failed in the chunk at offset {offset - 9 - length} "
+                                    "(its data are damaged)") from None
+            except FormatError as e:
+                raise DamagedRecord(str(e)) from None
+            chunk_at = offset - 9 - length
+            times = [t for entries in chunk_index.values() for t, _ in entries]
+            if times and (record.message_start_time, record.message_end_time) != (min(times), max(times)):
+                raise DamagedRecord(f"the chunk at offset {chunk_at}: its head's time range contradicts its messages")
+            yield from records
+            continue
+        if opcode == Opcode.MESSAGE_INDEX:
+            expected = chunk_index.pop(record.channel_id, None)
+            if expected is None or sorted(record.records) != sorted(expected):
+                raise DamagedRecord(f"{where}: does not match the chunk at offset {chunk_at} before it")
+        elif opcode == Opcode.DATA_END:
+            if record.data_section_crc not in (0, data_crc):
+                raise DamagedRecord("CRC check failed over the data section (the chunks check out: the damage is "
+                                    "in a message index or metadata record, or in the file's header)")
+            section = "summary"
+        yield record
+        if opcode == Opcode.FOOTER:
+            closing = stream.read(len(MAGIC))
+            if closing != MAGIC[:len(closing)] or offset + len(closing) < size:
+                raise DamagedRecord(f"offset {offset}: the closing magic after the footer is damaged or "
+                                    "followed by other bytes")
+            if len(closing) < len(MAGIC):
+                raise RecordCut(f"the file ends inside its closing magic (offset {offset})")
+            return
 
 
 def _decode(topic: str, data: bytes):
@@ -193,20 +361,13 @@ def read_recording(path: str | Path) -> Recording:
                     if topic not in TOPICS:
                         continue  # a topic added by a newer minor revision: ignore it
                     started = _dispatch(rec, topic, _decode(topic, record.data), parts, started)
-        except CRCValidationError as e:
-            raise RecordingError(f"{path}: CRC check failed after {len(rec.iterations)} complete iterations ({e})") from None
-        except UnicodeDecodeError:  # a damaged byte in a record outside the chunks (no CRC covers those)
-            raise RecordingError(f"{path}: damaged after {len(rec.iterations)} complete iterations "
-                                 "(a text field that is not UTF-8)") from None
-        except (EndOfFile, struct.error, RecordLengthLimitExceeded, InvalidMagic) as e:
-            rec.problem = f"cut short after {len(rec.iterations)} complete iterations ({type(e).__name__})"
-        except McapError as e:
-            rec.problem = f"unreadable after {len(rec.iterations)} complete iterations ({e})"
+        except RecordCut as e:
+            rec.problem = f"cut short after {len(rec.iterations)} complete iterations ({e})"
+        except DamagedRecord as e:
+            raise RecordingError(f"{path}: damaged after {len(rec.iterations)} complete iterations: {e}") from None
         except FormatError as e:
             raise RecordingError(f"{path}: {e}") from None
         rec.complete = footer and not rec.problem  # footer and closing magic both read
-        if not footer and not rec.problem:
-            rec.problem = f"no footer: cut short after {len(rec.iterations)} complete iterations"
         if started is None:
             raise RecordingError(f"{path}: no /run/started message; not a GAPS recording or cut before it")
         return rec
@@ -279,6 +440,53 @@ def open_indexed(path: str | Path) -> IndexedReader | None:
     except RecordingError:
         stream.close()
         raise
+
+
+def check_integrity(path: str | Path) -> str:
+    """'' when nothing in the file contradicts its checksums and structure, else the first damage
+    (one line, naming what and where). A file cut short is not damaged (`Recording.problem` says
+    where it was cut). A complete file is checked by the CRC of its data section over the raw
+    bytes (about 2 GB/s here); only when that fails is it read record by record to name the damage."""
+    path = Path(path)
+    with open_mcap(path) as stream:  # (the footer and the summary's CRC are checked here)
+        if _data_section_intact(stream):
+            return ""
+        stream.seek(0)
+        try:
+            for _ in iter_records(stream):
+                pass
+        except RecordCut:
+            return ""
+        except FormatError as e:
+            return str(e)
+    return ""
+
+
+def _data_section_intact(stream) -> bool:
+    """True when the file is complete and the CRC its DataEnd record holds is that of the bytes before it."""
+    size = os.fstat(stream.fileno()).st_size
+    if size < len(MAGIC) + FOOTER_TAIL + 13:
+        return False
+    stream.seek(size - FOOTER_TAIL)
+    tail = stream.read(FOOTER_TAIL)
+    if tail[-len(MAGIC):] != MAGIC or tail[0] != Opcode.FOOTER:
+        return False
+    summary_start = struct.unpack_from("<Q", tail, 9)[0]
+    data_end = (summary_start or size - FOOTER_TAIL) - 13
+    if data_end < len(MAGIC):
+        return False
+    stream.seek(data_end)
+    opcode, length, expected = struct.unpack("<BQI", stream.read(13))
+    if opcode != Opcode.DATA_END or length != 4 or expected == 0:
+        return False
+    stream.seek(0)
+    computed, left = 0, data_end
+    while left:
+        block = stream.read(min(left, 1 << 22))
+        if not block:
+            return False
+        computed, left = zlib.crc32(block, computed), left - len(block)
+    return computed == expected
 
 
 FOOTER_TAIL = 1 + 8 + 8 + 8 + 4 + len(MAGIC)  # opcode, length, summary_start, summary_offset_start, crc, magic

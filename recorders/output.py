@@ -17,6 +17,9 @@ file that someone may be writing or reading.
 * `replace(path)`: `path` exists and nobody holds it (else `OutputBusy`): its lock is taken
   at once and kept until `close()`, and `original` reads it meanwhile; `publish()` renames the
   new file over it (the old file's readers keep reading the old data).
+* Symbolic links are never written through: a link at `path` is itself replaced by the new
+  file (the file it points to stays as it was); a link to nothing counts as existing for
+  `create(path)` and is replaced by `create(path, force=True)`.
 * Locks are `fcntl.flock(LOCK_EX | LOCK_NB)` on the file itself: advisory, taken by every writer
   of this project and by none of its readers, released by the kernel when the process dies (kill
   -9 leaves no stale lock). After taking the lock on an existing file, `replace` checks that the
@@ -116,6 +119,7 @@ class OutputFile:
         self.temp_path: Path | None = None  # the new file until it is published (created by the first write)
         self._fd = -1
         self._closed = False
+        self._over_link = False  # publish() renames over a dangling symbolic link at `path`
 
     def _file(self) -> int:
         """The new file's descriptor; it is created (beside `path`, locked) on first use."""
@@ -142,6 +146,8 @@ class OutputFile:
             return cls.replace(path, missing_ok=True)
         if os.path.isdir(path):  # (--force cannot help: a folder is never replaced)
             raise OutputExists(f"{path} is a directory; give a file name")
+        if os.path.islink(path) and not os.path.exists(path):
+            raise OutputExists(f"{path} is a symbolic link to a missing file; refusing to replace it (use --force)")
         if os.path.lexists(path):
             raise OutputExists(f"{path} exists; refusing to overwrite it (use --force)")
         return cls(path, None)
@@ -154,7 +160,9 @@ class OutputFile:
         if original is None and not missing_ok:
             raise FileNotFoundError(errno.ENOENT, "no such file", str(path))
         try:
-            return cls(path, original)
+            out = cls(path, original)
+            out._over_link = original is None and os.path.islink(path)  # a dangling link: replaced, never followed
+            return out
         except BaseException:
             if original is not None:
                 original.close()
@@ -192,8 +200,8 @@ class OutputFile:
             return
         self.sync()
         temp = self.temp_path
-        if self.original is not None:
-            os.replace(temp, self.path)  # over the file whose lock we hold
+        if self.original is not None or self._over_link:
+            os.replace(temp, self.path)  # over the file whose lock we hold (or over a link to nothing)
         else:
             try:
                 os.link(temp, self.path)  # fails rather than replace what is there

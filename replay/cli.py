@@ -38,7 +38,7 @@ from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .rounding import ULP_BOUND
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
-from .report import ReportError, report
+from .report import ReportError, report, shown
 from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_out, parse_seeds, plan, sweep
 
 DESCRIPTION = """\
@@ -616,18 +616,24 @@ def _report(args: argparse.Namespace) -> int:
     try:
         result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
     except ReportError as e:
-        print(f"gaps report: error: {e}", file=sys.stderr)
+        print(f"gaps report: error: {shown(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. a file where the figures folder goes, a read-only folder, a full disk
-        print(f"gaps report: error: cannot write {e.filename or args.dir}: {e.strerror or e}", file=sys.stderr)
+        print(f"gaps report: error: cannot write {shown(e.filename or args.dir)}: {shown(e.strerror or e)}; "
+              "the report's files are as they were", file=sys.stderr)
         return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
-        print(f"gaps report: left out {path}: {why}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
     for path, kept in result.duplicates:
-        print(f"gaps report: left out {path}: the same run (settings and seed) as {kept}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}", file=sys.stderr)
+    cut = sum(row["cut_runs"] for row in result.rows)
+    if cut:
+        print(f"gaps report: {cut} runs cut short or interrupted are left out of the rows' numbers (listed in the "
+              "report; continue them with gaps resume or the same gaps sweep)", file=sys.stderr)
     folder = Path(args.dir)
-    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {folder / 'report.md'}, "
-          f"{folder / 'report.csv'}, {folder / 'report.json'}, {len(result.figures)} figures in {folder / 'figures'}")
+    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {shown(folder / 'report.md')}, "
+          f"{shown(folder / 'report.csv')}, {shown(folder / 'report.json')}, {len(result.figures)} figures in "
+          f"{shown(folder / 'figures')}")
     return 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recorders.mcap_reader import MAGIC, RecordingError
+from recorders.mcap_reader import MAGIC, RecordingError, check_integrity
 from recorders.platform_info import as_json as platform_json
 from recorders.platform_info import compare as compare_platforms
 from recorders.platform_info import describe as describe_platform
@@ -85,17 +85,22 @@ def _print_json(obj) -> None:
 
 
 def cmd_info(args) -> int:
-    with open_run(args.run) as run:
-        d = info_dict(run)
+    try:
+        with open_run(args.run) as run:
+            d = info_dict(run)
+    except RecordingError as e:  # (e.g. a chunk info needs is damaged: named as the whole file's first damage)
+        damage = check_integrity(args.run)
+        raise RecordingError(f"{args.run}: damaged: {damage}") if damage else e
+    d["damage"] = check_integrity(args.run) if d["complete"] else ""  # (a cut file was read whole: checked)
     if args.json:
         _print_json(d)
-        return 0
+        return 1 if d["damage"] else 0
     print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
     print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
           f"expansions at iterations: {d['expansions_at']}")
     print(f"  final J: {d['final_J']}   parameters: {d['parameters']}   split searches: {d['searches']} "
           f"(list them: gaps replay searches {d['path']})")
-    state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
+    state = f"DAMAGED: {d['damage']}" if d["damage"] else ("complete" if d["complete"] else f"CUT SHORT: {d['problem']}")
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
     if run.platform:
         print(f"  platform: {platform_summary(run.platform)}")
@@ -107,7 +112,7 @@ def cmd_info(args) -> int:
         print("  platform: not named (a record made before records named their platform)")
     for start, p in (run.platforms if len(run.platforms) > 1 else []):
         print(f"  from iteration {start}: {platform_summary(p) if p else 'platform not named'}")
-    return 0
+    return 1 if d["damage"] else 0
 
 
 def _resolve(run, args) -> int:
@@ -131,6 +136,9 @@ def cmd_policy(args) -> int:
 
 
 def cmd_recheck(args) -> int:
+    damage = check_integrity(args.run)
+    if damage:  # (what is damaged cannot be re-checked as recorded)
+        raise RecordingError(f"{args.run}: damaged: {damage}")
     with open_run(args.run) as run:
         report = recheck(run)
     exact = getattr(args, "exact", False)

@@ -15,6 +15,7 @@ seed, e.g. a copy in a backup folder) is named and left out.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -28,6 +29,7 @@ import numpy as np
 from gaps.envs import make_env
 from gaps.lqr_exact import best_linear_policy
 from recorders.mcap_reader import RecordingError
+from recorders.output import OutputFile
 
 from .run import open_run
 
@@ -57,7 +59,7 @@ CSV_COLUMNS = (
     "env", "algo", "settings", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
     "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
     "iterations_mean", "wall_time_mean_s", "eval_episodes", "J_star_exact", "paper_J", "paper_J_ci_low",
-    "paper_J_ci_high", "paper_d",
+    "paper_J_ci_high", "paper_d", "cut_runs",
 )
 
 
@@ -192,7 +194,17 @@ def _shown(value) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
+def is_cut(r: RunRecord) -> bool:
+    """A run that did not reach its end: cut short, interrupted, or stopped by an error. (A run
+    that diverged did end: divergence is a result of its settings.)"""
+    ended = r.finished == "diverged" or (r.finished == "iterations" and r.iterations == r.iterations_configured)
+    return not (r.complete and ended)
+
+
 def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
+    """One row per (env, algo, settings). A row's numbers are those of its runs that reached
+    their end; cut runs (`is_cut`) are counted in `cut_runs` and left out of them, since a run
+    cut at iteration 72 of 200 is not a sample of the same quantity."""
     groups: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
     for r in runs:
         groups[(r.env, r.algo, json.dumps(settings_of(r), sort_keys=True))].append(r)
@@ -204,27 +216,30 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
             labels[(env, algo, json.dumps(v, sort_keys=True))] = ", ".join(f"{k}={_shown(v.get(k))}" for k in differ)
     order = {e: i for i, e in enumerate(ENV_ORDER)}
     rows = []
-    for key, group in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
+    for key, every in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
         env, algo, _ = key
+        group, cut = [r for r in every if not is_cut(r)], [r for r in every if is_cut(r)]
         J, low, high = t_interval([r.final_J for r in group])
         L, L_low, L_high = t_interval([r.J_last10 for r in group])
-        params, splits = [r.params for r in group], [r.splits for r in group]
+        params, splits = [r.params for r in group] or [math.nan], [r.splits for r in group] or [math.nan]
         row = {
             "env": env, "algo": algo, "settings": labels[key], "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
             "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
             "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,
             "params_min": min(params), "params_max": max(params), "splits_min": min(splits), "splits_max": max(splits),
-            "iterations_mean": float(np.mean([r.iterations for r in group])),
-            "wall_time_mean_s": float(np.mean([r.wall_time_s for r in group])),
+            "iterations_mean": float(np.mean([r.iterations for r in group])) if group else math.nan,
+            "wall_time_mean_s": float(np.mean([r.wall_time_s for r in group])) if group else math.nan,
             "eval_episodes": sorted({r.eval_episodes for r in group if r.eval_episodes is not None}),
-            "J_star_exact": exact_best_linear(env, group[0].config),
+            "J_star_exact": exact_best_linear(env, every[0].config),
             "paper_J": None, "paper_J_ci_low": None, "paper_J_ci_high": None, "paper_d": None,
+            "cut_runs": len(cut),
         }
         if paper and (env, algo) in PAPER_TABLE1:
             d, pj, (pl, ph) = PAPER_TABLE1[(env, algo)]
             row.update(paper_J=pj, paper_J_ci_low=pl, paper_J_ci_high=ph, paper_d=d)
         row["seed_list"] = sorted(r.seed for r in group)
         row["records"] = sorted(r.path for r in group)
+        row["cut_records"] = sorted(r.path for r in cut)
         rows.append(row)
     return rows
 
@@ -243,12 +258,54 @@ def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "
     rows = summarize(runs, paper)
     incomplete = [r.path for r in runs if not (r.complete and r.finished == "iterations"
                                                  and r.iterations == r.iterations_configured)]
-    figures = draw_figures(folder, runs, rows, paper)
+    figures_folder = _figures_folder(folder)
+    images = draw_figures(runs, rows, paper)
+    figures = [str(Path("figures") / name) for name in images]
     result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates)
-    _write_csv(folder / "report.csv", rows)
-    _write_json(folder / "report.json", result, command_line)
-    (folder / "report.md").write_text(markdown(result, command_line))
+    # Everything is made before anything is written; then every file is written beside its
+    # place and all are renamed into place together (a link there is replaced, never followed).
+    files = {folder / "report.md": markdown(result, command_line).encode(),
+             folder / "report.csv": _csv_text(rows).encode(),
+             folder / "report.json": _json_text(result, command_line).encode()}
+    figures_folder.mkdir(exist_ok=True)
+    files.update({figures_folder / name: png for name, png in images.items()})
+    write_together(files)
+    _remove_stale_figures(figures_folder, set(images))
     return result
+
+
+def _figures_folder(folder: Path) -> Path:
+    out = folder / "figures"
+    if out.is_symlink():
+        raise ReportError(f"{out} is a symbolic link (to {os.readlink(out)}); the report writes its figures only "
+                          "into a folder of its own there and never through a link: remove the link")
+    return out
+
+
+def write_together(files: dict[Path, bytes]) -> None:
+    """Write every file beside its place (.NAME.<random>.tmp), then rename each into place: all
+    of them or, if a write fails (a full disk), none -- the earlier files stay as they were."""
+    outputs: list[OutputFile] = []
+    try:
+        for path, data in files.items():
+            outputs.append(OutputFile.create(path, force=True))
+            try:
+                outputs[-1].write(data)
+            except OSError as e:
+                raise OSError(e.errno, e.strerror, str(path)) from None
+        for out in outputs:
+            out.publish()
+    finally:
+        for out in outputs:
+            out.close()
+
+
+def _remove_stale_figures(out: Path, now: set[str]) -> None:
+    """A figure of an earlier report whose runs are gone would sit beside the new ones as if
+    current: the report's own figures that were not drawn now are removed (nothing else is)."""
+    for stale in [*out.glob("learning-*.png"), *out.glob("partitions-*.png"), out / "final-J.png"]:
+        if stale.name not in now and stale.is_file() and not stale.is_symlink():
+            stale.unlink()
 
 
 def _clean(x):
@@ -261,27 +318,42 @@ def _clean(x):
     return x
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(CSV_COLUMNS)
-        for row in rows:
-            values = []
-            for name in CSV_COLUMNS:
-                v = row.get(name)
-                if isinstance(v, list):
-                    v = " ".join(str(x) for x in v)
-                values.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
-            writer.writerow(values)
+def _csv_text(rows: list[dict]) -> str:
+    f = io.StringIO(newline="")
+    writer = csv.writer(f)
+    writer.writerow(CSV_COLUMNS)
+    for row in rows:
+        values = []
+        for name in CSV_COLUMNS:
+            v = row.get(name)
+            if isinstance(v, list):
+                v = " ".join(str(x) for x in v)
+            values.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+        writer.writerow(values)
+    return f.getvalue()
 
 
-def _write_json(path: Path, r: Report, command_line: str) -> None:
+def _json_text(r: Report, command_line: str) -> str:
+    """(Paths are as the file system has them: a name that is not UTF-8 keeps its bytes as
+    \\udcXX escapes, which json writes as ASCII and Python's os.fsencode turns back into the name.)"""
     doc = {"command_line": command_line, "paper_source": PAPER_SOURCE if r.paper else None,
            "rows": r.rows, "runs": [x.for_json() for x in r.runs],
            "unreadable": [{"path": p, "why": w} for p, w in r.unreadable],
            "duplicates": [{"path": p, "same_run_as": k} for p, k in r.duplicates], "incomplete": r.incomplete,
            "figures": r.figures}
-    path.write_text(json.dumps(_clean(doc), indent=1, allow_nan=False))
+    return json.dumps(_clean(doc), indent=1, allow_nan=False, ensure_ascii=True)
+
+
+def shown(text) -> str:
+    """A name as a report shows it: bytes that are not UTF-8 and unprintable characters escaped
+    (x\\xff.mcap, a\\nb.mcap), so that it can be printed and written as UTF-8."""
+    text = os.fsencode(str(text)).decode("utf-8", "backslashreplace")
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def _cell(text) -> str:
+    """`shown`, safe inside a Markdown table cell (a '|' would end the cell)."""
+    return shown(text).replace("|", "\\|")
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -295,14 +367,15 @@ def _interval(low, high) -> str:
 
 
 def markdown(r: Report, command_line: str) -> str:
-    lines = [f"# Report: {r.folder}", ""]
+    lines = [f"# Report: {shown(r.folder)}", ""]
     if command_line:
-        lines += [f"Made by `{command_line}` from the records alone (no training, no simulation).", ""]
+        lines += [f"Made by `{shown(command_line)}` from the records alone (no training, no simulation).", ""]
     lines += [
         f"Final J: mean over seeds of each run's recorded evaluation (`/run/evaluation`: the final policy on fresh "
         f"episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed). Batch J: the mean "
         f"over seeds of the batch-mean return of each run's last {LAST} iterations. d: parameters of the final "
-        f"policy (mean, min-max over seeds).", "",
+        f"policy (mean, min-max over seeds). Runs cut short (or interrupted) are left out of a row's numbers "
+        f"and counted beside its seeds.", "",
     ]
     with_settings = any(row["settings"] for row in r.rows)
     head = "| env | algo |" + (" settings |" if with_settings else "") + \
@@ -317,11 +390,12 @@ def markdown(r: Report, command_line: str) -> str:
     lines += [head, sep]
     for row in r.rows:
         d = (f"{_fmt(row['params_mean'], 3)} ({row['params_min']}-{row['params_max']})"
-             if row["params_min"] != row["params_max"] else str(row["params_min"]))
+             if row["params_min"] != row["params_max"] else str(row["params_min"])) if row["seeds"] else "—"
         splits = (f"{_fmt(row['splits_mean'], 3)} ({row['splits_min']}-{row['splits_max']})"
-                  if row["splits_min"] != row["splits_max"] else str(row["splits_min"]))
-        line = (f"| {row['env']} | {row['algo']} |" + (f" {row['settings'] or '—'} |" if with_settings else "") +
-                f" {row['seeds']} | {_fmt(row['J_mean'])} | "
+                  if row["splits_min"] != row["splits_max"] else str(row["splits_min"])) if row["seeds"] else "—"
+        seeds = f"{row['seeds']} (+{row['cut_runs']} cut, left out)" if row["cut_runs"] else str(row["seeds"])
+        line = (f"| {row['env']} | {row['algo']} |" + (f" {_cell(row['settings']) or '—'} |" if with_settings else "") +
+                f" {seeds} | {_fmt(row['J_mean'])} | "
                 f"{_interval(row['J_ci_low'], row['J_ci_high'])} | {_fmt(row['J_last10_mean'])} | {d} | {splits} | "
                 f"{_fmt(row['iterations_mean'], 5)} | {_duration(row['wall_time_mean_s'])} |")
         if r.paper:
@@ -337,27 +411,29 @@ def markdown(r: Report, command_line: str) -> str:
     for x in sorted(r.runs, key=lambda x: (x.env, x.algo, x.seed)):
         ev = f"{_fmt(x.final_J)} ± {_fmt(1.96 * x.final_J_stderr, 2)} ({x.eval_episodes})" if x.final_J is not None else "—"
         at = ", ".join(map(str, x.split_iterations[:12])) + (" …" if len(x.split_iterations) > 12 else "")
-        lines.append(f"| {Path(x.path).name} | {x.seed} | {ev} | {_fmt(x.J_last10)} | {x.params} | {at or '—'} | "
+        lines.append(f"| {_cell(Path(x.path).name)} | {x.seed} | {ev} | {_fmt(x.J_last10)} | {x.params} | {at or '—'} | "
                      f"{x.iterations}/{x.iterations_configured} | {_duration(x.wall_time_s)} |")
     if r.figures:
         lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in r.figures]
     notes = []
     for path, why in r.unreadable:
-        notes.append(f"- **Unreadable, left out:** `{path}`: {why}")
+        notes.append(f"- **Unreadable, left out:** `{shown(path)}`: {shown(why)}")
     for path, kept in r.duplicates:
-        notes.append(f"- **Left out:** `{path}`: the same run (settings and seed) as `{kept}`")
+        notes.append(f"- **Left out:** `{shown(path)}`: the same run (settings and seed) as `{shown(kept)}`")
+    cut = {p for row in r.rows for p in row["cut_records"]}
     for path in r.incomplete:
-        notes.append(f"- **Incomplete run** (cut short or not finished; reported with what it has): `{path}`")
+        what = "left out of its row's numbers, listed under Runs" if path in cut else "reported with what it has"
+        notes.append(f"- **Incomplete run** (cut short or not finished; {what}): `{shown(path)}`")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
     for path in missing_eval:
-        notes.append(f"- No recorded evaluation (the final J is missing from the table for it): `{path}`")
+        notes.append(f"- No recorded evaluation (the final J is missing from the table for it): `{shown(path)}`")
     if notes:
         lines += ["", "## Notes", ""] + notes
     commits = sorted({(x.git_commit or "unknown") for x in r.runs})
     versions = sorted({json.dumps(x.versions, sort_keys=True) for x in r.runs})
     lines += ["", "## Provenance", "",
-              f"- Records made by gaps-toolkit at commit(s) {', '.join(f'`{c[:12]}`' for c in commits)}.",
-              *[f"- Versions: {', '.join(f'{k} {v}' for k, v in json.loads(v).items())}" for v in versions[:3]],
+              f"- Records made by gaps-toolkit at commit(s) {', '.join(f'`{shown(c[:12])}`' for c in commits)}.",
+              *[f"- Versions: {shown(', '.join(f'{k} {v}' for k, v in json.loads(v).items()))}" for v in versions[:3]],
               f"- Report made on {platform.node() or 'this machine'}: {platform.platform()}, "
               f"{os.cpu_count()} cores, Python {platform.python_version()}."]
     return "\n".join(lines) + "\n"
@@ -375,31 +451,28 @@ def _duration(seconds) -> str:
 
 # -- figures --------------------------------------------------------------------------------------
 
-def draw_figures(folder: Path, runs: list[RunRecord], rows: list[dict], paper: bool) -> list[str]:
+def draw_figures(runs: list[RunRecord], rows: list[dict], paper: bool) -> dict[str, bytes]:
+    """The report's figures: file name -> PNG bytes (nothing is written here)."""
     import matplotlib  # noqa: PLC0415 - the report alone draws
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    out = folder / "figures"
-    out.mkdir(exist_ok=True)
-    written = []
+    out: dict[str, bytes] = {}
     by_env: dict[str, list[RunRecord]] = defaultdict(list)
     for r in runs:
         by_env[r.env].append(r)
     for env, group in sorted(by_env.items(), key=lambda kv: ENV_ORDER.index(kv[0]) if kv[0] in ENV_ORDER else 99):
-        written.append(_learning_curves(plt, out, env, group, rows))
-        partition = _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy])
-        if partition:
-            written.append(partition)
-    written.append(_final_J_dots(plt, out, rows, runs, paper))
-    # A figure of an earlier report whose runs are gone would sit beside the new ones as if
-    # current: the report's own figures that were not drawn now are removed (nothing else is).
-    now = {Path(w).name for w in written}
-    for stale in [*out.glob("learning-*.png"), *out.glob("partitions-*.png"), out / "final-J.png"]:
-        if stale.name not in now and stale.is_file():
-            stale.unlink()
-    return [str(Path("figures") / Path(w).name) for w in written]
+        _learning_curves(plt, out, env, group, rows)
+        _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy and not is_cut(r)])
+    _final_J_dots(plt, out, rows, runs, paper)
+    return out
+
+
+def _save(fig, out: dict[str, bytes], name: str) -> None:
+    png = io.BytesIO()
+    fig.savefig(png, dpi=110, format="png")
+    out[name] = png.getvalue()
 
 
 def _settings_line(r: RunRecord) -> str:
@@ -412,13 +485,15 @@ def _row_runs(row: dict, runs: list[RunRecord]) -> list[RunRecord]:
     return [r for r in runs if r.path in paths]
 
 
-def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: list[dict]) -> str:
+def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: list[dict]) -> None:
     from scipy.stats import t  # noqa: PLC0415
 
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
     styles = defaultdict(lambda: iter(("-", "--", "-.", ":") * 8))  # rows of one algo: other settings
     for row in (row for row in rows if row["env"] == env):
         algo, runs = row["algo"], _row_runs(row, group)
+        if not runs:  # (every run of the row was cut)
+            continue
         length = max(len(r.curve) for r in runs)
         curves = np.full((len(runs), length), np.nan)
         for i, r in enumerate(runs):
@@ -448,15 +523,13 @@ def _learning_curves(plt, out: Path, env: str, group: list[RunRecord], rows: lis
                  "dotted: expansions", fontsize=9)
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
-    path = out / f"learning-{env}.png"
-    fig.savefig(path, dpi=110)
+    _save(fig, out, f"learning-{env}.png")
     plt.close(fig)
-    return str(path)
 
 
-def _final_partitions(plt, out: Path, env: str, runs: list[RunRecord]) -> str | None:
+def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord]) -> None:
     if not runs:
-        return None
+        return
     dims = len(runs[0].policy["low"][0])
     if dims not in (1, 2):
         return None
@@ -505,13 +578,11 @@ def _final_partitions(plt, out: Path, env: str, runs: list[RunRecord]) -> str | 
         mappable = plt.cm.ScalarMappable(norm=plt.Normalize(0, vmax), cmap=cmap)
         fig.colorbar(mappable, ax=axes, label="|mean action| of the region", shrink=0.8)
         fig.suptitle(f"{env}: final GAPS partitions (clipped to [-5, 5]^2)", fontsize=9)
-    path = out / f"partitions-{env}.png"
-    fig.savefig(path, dpi=110)
+    _save(fig, out, f"partitions-{env}.png")
     plt.close(fig)
-    return str(path)
 
 
-def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper: bool) -> str:
+def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper: bool) -> None:
     envs = [e for e in ENV_ORDER if any(r["env"] == e for r in rows)] + sorted(
         {r["env"] for r in rows} - set(ENV_ORDER))
     widths = [max(2, sum(row["env"] == env for row in rows)) for env in envs]  # one column per row
@@ -536,7 +607,5 @@ def _final_J_dots(plt, out: Path, rows: list[dict], runs: list[RunRecord], paper
         ax.grid(alpha=0.3, axis="y")
     axes.flat[0].set_ylabel("final J (recorded evaluation)")
     fig.suptitle("final J per seed (dots), mean (bar)" + (", the paper's value (star)" if paper else ""), fontsize=9)
-    path = out / "final-J.png"
-    fig.savefig(path, dpi=110)
+    _save(fig, out, "final-J.png")
     plt.close(fig)
-    return str(path)

@@ -41,9 +41,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, Message, Metadata
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.stream_reader import StreamReader
 
 from gaps.config import RECORDED_WHEN_CHANGED, Config, ConfigError
 from gaps.envs import make_env
@@ -54,13 +54,14 @@ from gaps.rollout import rollout
 from gaps.train import (ROLLOUT_STREAM, TrainState, initial_state, iteration_rng, new_convergence_test, new_optimizer,
                         split_test_settings, train)
 from recorders import codec
-from recorders.mcap_reader import RECORD_SIZE_LIMIT, iter_records, open_indexed, open_mcap
+from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordCut, check_integrity, iter_records, open_indexed, open_mcap
 from recorders.mcap_recorder import McapRecorder, git_state
 from recorders.output import OutputBusy, OutputExists, OutputFile
 from recorders.schema import (
     CLASSES,
     FORMAT_VERSION,
     ITERATION_TOPICS,
+    NS_PER_ITERATION,
     REQUIRED_ITERATION_TOPICS,
     TOPICS,
     FormatError,
@@ -105,7 +106,8 @@ class _Group:
 
 def _groups(path: Path, metadata: dict):
     """Every message of the record in file order, grouped by log_time; CRC-checked. A cut (a
-    crash) ends the groups; damage is an error."""
+    crash: the file ends inside its last record) ends the groups; damage anywhere before the end
+    is an error (`recorders.mcap_reader.iter_records` tells the two apart)."""
     topics: dict[int, str] = {}
     group: _Group | None = None
     with open_mcap(path) as stream:
@@ -125,14 +127,10 @@ def _groups(path: Path, metadata: dict):
                             yield group
                         group = _Group(record.log_time)
                     group.messages.append((topic, record.log_time, record.publish_time, record.data))
-        except CRCValidationError:
-            raise ResumeError(f"{path}: CRC check failed: the record is damaged, not just cut short") from None
-        except UnicodeDecodeError:  # (in a record outside the chunks, which no CRC covers)
-            raise ResumeError(f"{path}: a text field that is not UTF-8: the record is damaged, not just cut short") from None
-        except (EndOfFile, RecordLengthLimitExceeded, InvalidMagic, McapError, ValueError, struct.error):
-            pass  # cut short (a crash): every complete chunk before the cut was read
-        except FormatError as e:
-            raise ResumeError(f"{path}: {e}") from None
+        except RecordCut:
+            pass  # cut short (a crash): every record before the cut was read, and is intact
+        except FormatError as e:  # (DamagedRecord among them) damage before the end: not a cut
+            raise ResumeError(f"{path}: damaged, not just cut short: {e}; nothing was changed") from None
     if group is not None:
         yield group
 
@@ -259,6 +257,9 @@ def _refuse_finished(source: Path, iterations: int | None) -> None:
         raise ResumeError(f"{source}: the run diverged ({finished[0].message}); continuing it would diverge again")
     wanted = iterations if iterations is not None else json.loads(started[0].config_json).get("iterations")
     if reason == "iterations" and isinstance(wanted, int) and wanted <= done:
+        damage = check_integrity(source)
+        if damage:
+            raise ResumeError(f"{source}: damaged: {damage}; nothing was changed")
         raise NothingToResume(f"{source} is complete ({done} iterations); nothing to do "
                               "(--iterations N continues it further)")
 
@@ -368,6 +369,7 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     k = 0
     for group in groups:
         if group.log_time != log_time(k) or not set(REQUIRED_ITERATION_TOPICS) <= group.topics:
+            _check_the_rest(source, k, group, groups)
             break  # the incomplete last iteration, or the old run's evaluation and end
         for topic, t, publish, data in group.messages:
             recorder.copy_message(topic, t, publish, data)
@@ -432,6 +434,17 @@ def _tail_window(started: RunStarted, config: Config, n: int, attempts: list[int
             return None
         out.append(WindowBatch(j, codec.decode_batch(msg, f"iteration {j}"), _recent_params(recent, j)))
     return out
+
+
+def _check_the_rest(source: Path, k: int, group: _Group, rest) -> None:
+    """After the last complete iteration (k - 1) a record holds only the run's end, at iteration
+    k's log time, or -- its last group -- an incomplete iteration k. Messages of any other
+    iteration there mean that iterations are missing from the middle: damaged, not cut."""
+    for g in (group, *rest):
+        if g.log_time != log_time(k) or (g is not group and g.topics & set(ITERATION_TOPICS)):
+            raise ResumeError(f"{source}: damaged, not just cut short: iteration {k} is missing or incomplete, "
+                              f"yet messages of iteration {g.log_time // NS_PER_ITERATION - 1} follow; "
+                              "nothing was changed")
 
 
 def _rebuild(started: RunStarted, config: Config, n: int, J: list[float], splits: list[SplitApplied],

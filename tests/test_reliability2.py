@@ -1,0 +1,327 @@
+"""Issue 19, the second outside reliability audit: one test (or a few) per item, each of which
+failed before its fix.
+
+Full disks are made by a small tmpfs in a private mount namespace (`unshare -rm`) where this
+process may mount one, and otherwise by a fake ENOSPC at the write layer (`os.write` raising
+OSError(ENOSPC) once a budget of bytes is spent); the tests say which they used. Ray is started
+only on 127.0.0.1 (RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0) and shut down here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+import re
+import shlex
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import assert_identical
+from mcap.reader import make_reader
+
+from gaps import Config, train
+import recorders.mcap_reader as mcap_reader
+from recorders.mcap_reader import RecordingError, read_recording
+from recorders.mcap_recorder import McapRecorder
+from replay.report import report
+from replay.resume import ResumeError, resume
+from test_hardening import can_mount_tmpfs
+
+REPO = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "CI": "1", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+GAPS = [sys.executable, "-m", "replay.cli"]
+
+
+def gaps(*args, timeout=300, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([*GAPS, *args], capture_output=True, text=True, timeout=timeout, env=ENV, **kw)
+
+
+def one_line_error(done: subprocess.CompletedProcess) -> str:
+    assert "Traceback" not in done.stderr, done.stderr
+    lines = [line for line in done.stderr.splitlines() if "error" in line]
+    assert len(lines) == 1, done.stderr
+    return lines[0]
+
+
+def record(path: Path, **settings) -> Path:
+    rec = McapRecorder(path, command_line=["test"])
+    try:
+        train(Config(**{"env": "lqr1d", "algo": "gaps", "seed": 0, **settings}), rec)
+    finally:
+        rec.close()
+    return path
+
+
+def chunks(path: Path) -> list:
+    with open(path, "rb") as f:
+        return sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory) -> Path:
+    """A finished 40-iteration lqr1d GAPS record (splits at 10 and 20)."""
+    return record(tmp_path_factory.mktemp("full") / "full.mcap", iterations=40)
+
+
+# -- 1. a damaged record is refused, not resumed as if cut -----------------------------------------
+
+def flipped(full: Path, dest: Path, at: int, bit: int, cut: int | None = None) -> Path:
+    data = bytearray(full.read_bytes()[:cut])
+    data[at] ^= 1 << bit
+    dest.write_bytes(bytes(data))
+    return dest
+
+
+def damage_sites(full: Path) -> dict[str, tuple[int, int]]:
+    """Where a flipped bit damages iteration 20's chunk (and the record after it): (byte, bit)."""
+    c = chunks(full)[21]  # (chunk 0 holds the run's start)
+    at = c.chunk_start_offset
+    return {
+        "opcode": (at, 3), "length, low bit": (at + 1, 3), "length, bit 20": (at + 3, 4),
+        "length, bit 45": (at + 6, 5), "uncompressed size": (at + 9 + 16, 2), "crc": (at + 9 + 24, 0),
+        "data": (at + 200, 6), "message index length": (at + c.chunk_length + 1 + 8 + 2, 4),
+    }
+
+
+@pytest.mark.parametrize("cut_after", [None, 30])
+def test_a_record_damaged_before_its_end_is_refused_and_left_as_it_is(full, tmp_path, cut_after):
+    """Flipping one bit in iteration 20's chunk (its type, its length, its head or data) of a
+    40-iteration record made `gaps resume` continue at iteration 20 (or 21): the 20 recorded
+    iterations after the damage were discarded and regenerated. Also for a record cut after
+    iteration 30 (a crash), where only the chunk CRCs and the record structure can tell."""
+    cut = chunks(full)[cut_after + 2].chunk_start_offset + 100 if cut_after else None  # inside the next chunk
+    for what, (at, bit) in damage_sites(full).items():
+        path = flipped(full, tmp_path / f"damaged-{len(what)}.mcap", at, bit, cut)
+        before = path.read_bytes()
+        with pytest.raises(ResumeError, match="damaged") as info:
+            resume(path, iterations=50)
+        assert "offset" in str(info.value), (what, str(info.value))
+        with pytest.raises(RecordingError, match="damaged"):
+            read_recording(path)
+        assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp")), what
+        if cut is None:
+            assert mcap_reader.check_integrity(path), what
+
+
+def test_without_iterations_a_damaged_finished_record_is_refused_not_nothing_to_do(full, tmp_path):
+    at, bit = damage_sites(full)["data"]
+    path = flipped(full, tmp_path / "d.mcap", at, bit)
+    done = gaps("resume", str(path), "--no-rerun")
+    assert done.returncode == 2 and "CRC check failed in the chunk at offset" in one_line_error(done)
+    assert "nothing to do" not in done.stdout
+
+
+def test_info_and_recheck_report_a_crc_failure(full, tmp_path):
+    """`replay info` said 'file: complete' with a bit flipped inside a chunk's data."""
+    path = flipped(full, tmp_path / "d.mcap", chunks(full)[26].chunk_start_offset + 200, 6)  # iteration 25
+    info = gaps("replay", "info", str(path))
+    assert info.returncode == 1 and "file: DAMAGED: CRC check failed in the chunk at offset" in info.stdout
+    as_json = gaps("replay", "info", str(path), "--json")
+    assert as_json.returncode == 1 and "CRC check failed" in json.loads(as_json.stdout)["damage"]
+    recheck = gaps("replay", "recheck", str(path))
+    assert recheck.returncode != 0 and "CRC check failed in the chunk" in one_line_error(recheck)
+    # In a chunk info reads (iteration 20 decided a split): one line naming the damage.
+    at, bit = damage_sites(full)["data"]
+    info = gaps("replay", "info", str(flipped(full, path, at, bit)))
+    assert info.returncode == 2 and "damaged: CRC check failed in the chunk at offset" in one_line_error(info)
+    assert gaps("replay", "info", str(full)).returncode == 0 and mcap_reader.check_integrity(full) == ""
+
+
+def test_a_flipped_bit_anywhere_is_refused_unless_it_is_in_the_cut_end(full, tmp_path):
+    """300 random single-bit flips in random prefixes (cut at a random byte, as kill -9 leaves
+    them) and in the whole file: the read is refused, or the flip is in the last, incomplete
+    record (the cut end), in a metadata record (no CRC covers those in a file without its
+    footer) or in the summary of a cut file (the data before it was checked by the data
+    section's CRC); then what is read equals what the unflipped prefix reads."""
+    data = full.read_bytes()
+    with open(full, "rb") as f:
+        summary = make_reader(f).get_summary()
+    metadata = [(m.offset, m.offset + m.length) for m in summary.metadata_indexes]
+    summary_start = struct.unpack("<BQQQI", data[-37:-8])[2]
+    rng = random.Random(19)
+    path, refused, accepted = tmp_path / "f.mcap", 0, 0
+    for _ in range(300):
+        cut = rng.choice([len(data), rng.randrange(chunks(full)[1].chunk_start_offset, len(data))])
+        at = rng.randrange(0, cut)
+        flipped(full, path, at, rng.randrange(8), cut)
+        try:
+            got = read_recording(path)
+        except RecordingError:
+            refused += 1
+            continue
+        accepted += 1
+        assert cut < len(data), f"a complete file with a bit flipped at {at} was read as intact"
+        where = re.search(r"record at offset (\d+)", got.problem)
+        in_cut_end = where is not None and at >= int(where.group(1))
+        assert in_cut_end or at >= summary_start or any(a <= at < b for a, b in metadata), (at, cut, got.problem)
+        path.write_bytes(data[:cut])
+        plain = read_recording(path)
+        assert [i.iteration for i in got.iterations] == [i.iteration for i in plain.iterations]
+        for a, b in zip(got.iterations, plain.iterations):
+            np.testing.assert_array_equal(a.params_after, b.params_after)
+    assert refused > 200 and accepted > 0
+
+
+def test_a_record_cut_at_any_byte_of_its_last_chunks_still_resumes_exactly(full, tmp_path):
+    """The strict reading must not take a cut for damage: cuts at every 97th byte of the last
+    two chunks and their message indexes resume to the uninterrupted record."""
+    ends = chunks(full)
+    start, stop = ends[-3].chunk_start_offset, ends[-1].chunk_start_offset + 200
+    for i, at in enumerate(range(start, stop, 97)):
+        path = tmp_path / f"cut{i}.mcap"
+        path.write_bytes(full.read_bytes()[:at])
+        resume(path)
+        assert_identical(path, full)
+
+
+# -- 2, 3, 13 and the Minor's Markdown table: gaps report ------------------------------------------
+
+@pytest.fixture(scope="module")
+def three_seeds(tmp_path_factory) -> list[Path]:
+    folder = tmp_path_factory.mktemp("seeds")
+    return [record(folder / f"lqr1d-gaps-seed{s}.mcap", iterations=30, seed=s, eval_episodes=100) for s in range(3)]
+
+
+def folder_with(tmp_path: Path, records: list[Path], names: list[str] | None = None) -> Path:
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    for i, r in enumerate(records):
+        (folder / (names[i] if names else r.name)).write_bytes(r.read_bytes())
+    return folder
+
+
+def test_report_never_writes_through_a_symlink(three_seeds, tmp_path):
+    """DIR/report.md, report.csv and a DIR/figures link pointing outside DIR were written through."""
+    folder = folder_with(tmp_path, three_seeds)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    for name in ("report.md", "report.csv", "report.json"):
+        (outside / name).write_text("mine")
+        (folder / name).symlink_to(outside / name)
+    done = gaps("report", str(folder))
+    assert done.returncode == 0, done.stderr
+    for name in ("report.md", "report.csv", "report.json"):
+        assert (outside / name).read_text() == "mine"  # the target is untouched
+        assert not (folder / name).is_symlink() and (folder / name).stat().st_size > 100  # the link was replaced
+    (outside / "figures").mkdir()
+    for f in (folder / "figures").iterdir():
+        f.unlink()
+    (folder / "figures").rmdir()
+    (folder / "figures").symlink_to(outside / "figures")
+    before = {p: p.read_bytes() for p in folder.glob("report.*")}
+    done = gaps("report", str(folder))
+    assert done.returncode == 2 and "symbolic link" in one_line_error(done)
+    assert list((outside / "figures").iterdir()) == []
+    assert {p: p.read_bytes() for p in folder.glob("report.*")} == before  # nothing written
+    # A link at a figure's own name is replaced too, not written through.
+    (folder / "figures").unlink()
+    (folder / "figures").mkdir()
+    (outside / "final-J.png").write_bytes(b"mine")
+    (folder / "figures" / "final-J.png").symlink_to(outside / "final-J.png")
+    assert gaps("report", str(folder)).returncode == 0
+    assert (outside / "final-J.png").read_bytes() == b"mine" and not (folder / "figures" / "final-J.png").is_symlink()
+
+
+def test_report_of_names_that_are_not_utf8_or_break_a_table(three_seeds, tmp_path):
+    """`x\\xff.mcap` was a UnicodeEncodeError traceback with report.md left empty while the CSV and
+    JSON were rewritten; a '|' or a newline in a name broke the Markdown table."""
+    names = [os.fsdecode(b"x\xff.mcap"), "a|b.mcap", "line\nbreak.mcap"]
+    folder = folder_with(tmp_path, three_seeds, names)
+    done = subprocess.run([*GAPS, "report", os.fsencode(folder)], capture_output=True, env=ENV, timeout=300)
+    assert done.returncode == 0 and b"Traceback" not in done.stderr, done.stderr
+    md = (folder / "report.md").read_text(encoding="utf-8")
+    runs = [line for line in md.splitlines() if line.startswith("| ") and ".mcap" in line]
+    assert len(runs) == 3 and all(line.count(" | ") == 7 for line in runs), runs  # 8 cells each
+    assert "x\\xff.mcap" in md and "a\\|b.mcap" in md and "line\\nbreak.mcap" in md
+    doc = json.loads((folder / "report.json").read_text())
+    assert sorted(os.fsencode(Path(r["path"]).name) for r in doc["runs"]) == sorted(os.fsencode(n) for n in names)
+
+
+FILL = ("import os, sys\n"
+        "fd = os.open(os.path.join(sys.argv[1], '.filler'), os.O_WRONLY | os.O_CREAT)\n"
+        "for block in (1 << 16, 4096, 1):\n"
+        "    try:\n"
+        "        while True:\n"
+        "            os.write(fd, bytes(block))\n"
+        "    except OSError:\n"
+        "        pass\n"
+        "os.ftruncate(fd, max(os.fstat(fd).st_size - int(sys.argv[2]), 0))\n")
+
+FAKE_ENOSPC = ("import errno, os, sys\n"
+               "real, budget = os.write, [int(os.environ['FAKE_ENOSPC_AFTER'])]\n"
+               "def write(fd, data):\n"
+               "    budget[0] -= len(data)\n"
+               "    if budget[0] < 0:\n"
+               "        raise OSError(errno.ENOSPC, 'No space left on device')\n"
+               "    return real(fd, data)\n"
+               "os.write = write\n"
+               "from replay.cli import main\n"
+               "sys.exit(main(sys.argv[1:]))\n")
+
+
+def on_a_full_disk(folder: Path, command: list[str], free: int) -> tuple[subprocess.CompletedProcess, Path]:
+    """Run the gaps `command` ('{folder}' in it: a copy of `folder`) on a file system with `free`
+    bytes left, and return its result and the copy as the command left it. Where a tmpfs can be
+    mounted (a private mount namespace) the copy is on a 64 MB tmpfs filled up to `free` bytes;
+    otherwise the command runs with a fake ENOSPC at the write layer once it has written `free`
+    bytes (os.write, which every output of this project goes through)."""
+    left = folder.with_name(folder.name + "-left")
+    if not can_mount_tmpfs():
+        shutil.copytree(folder, left, symlinks=True)
+        done = subprocess.run([sys.executable, "-c", FAKE_ENOSPC, *[a.replace("{folder}", str(left)) for a in command]],
+                              capture_output=True, text=True, env={**ENV, "FAKE_ENOSPC_AFTER": str(free)}, timeout=600)
+        return done, left
+    mnt = folder.with_name(folder.name + "-mnt")
+    mnt.mkdir()
+    work = mnt / "work"
+    gaps_command = " ".join(shlex.quote(a.replace("{folder}", str(work))) for a in [*GAPS, *command])
+    script = (f"mount -t tmpfs -o size=64m tmpfs {mnt} && cp -a {shlex.quote(str(folder))} {work} && "
+              f"{sys.executable} -c {shlex.quote(FILL)} {work} {free} && "
+              f"{{ {gaps_command}; echo $? > {mnt}.rc; }}; rm -f {work}/.filler; "  # (the exit code off the tmpfs)
+              f"cp -a {work} {shlex.quote(str(left))} && echo gaps-exit-code=$(cat {mnt}.rc)")
+    done = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, env=ENV, timeout=600)
+    stdout, _, code = done.stdout.rpartition("gaps-exit-code=")
+    assert code.strip().isdigit(), done.stdout + done.stderr
+    return subprocess.CompletedProcess(command, int(code), stdout, done.stderr), left
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file() or p.is_symlink()}
+
+
+def test_report_files_are_written_together_or_not_at_all(three_seeds, tmp_path):
+    """On a full disk report.md was left empty while the CSV and JSON were new. Now nothing
+    changes, no temporary file stays, exit 74 and one line."""
+    folder = folder_with(tmp_path, three_seeds[:1])
+    assert gaps("report", str(folder)).returncode == 0
+    for r in three_seeds[1:]:  # the next report is longer
+        (folder / r.name).write_bytes(r.read_bytes())
+    before = snapshot(folder)
+    done, left = on_a_full_disk(folder, ["report", "{folder}"], free=4096)
+    assert done.returncode == 74 and "No space left on device" in one_line_error(done)
+    assert snapshot(left) == before
+
+
+def test_a_cut_run_is_left_out_of_its_row_and_counted(three_seeds, tmp_path):
+    """One seed cut at iteration 12 of 30: the row said 'seeds 3', final J over 2 seeds, batch J
+    and 'iterations 24' with the cut run in them, and the CSV did not show it."""
+    folder = folder_with(tmp_path, three_seeds)
+    cut = folder / "lqr1d-gaps-seed2.mcap"
+    cut.write_bytes(cut.read_bytes()[:chunks(three_seeds[2])[13].chunk_start_offset])
+    result = report(folder)
+    (row,) = result.rows
+    whole = [read_recording(p) for p in three_seeds[:2]]
+    batch_J = [np.mean([i.J for i in r.iterations][-10:]) for r in whole]
+    assert row["seeds"] == 2 and row["cut_runs"] == 1 and row["iterations_mean"] == 30
+    assert row["J_last10_mean"] == pytest.approx(np.mean(batch_J), rel=1e-12)
+    (csv_row,) = csv.DictReader(open(folder / "report.csv"))
+    assert csv_row["seeds"] == "2" and csv_row["cut_runs"] == "1"
+    md = (folder / "report.md").read_text()
+    assert "| lqr1d | gaps | 2 (+1 cut, left out) |" in md and "lqr1d-gaps-seed2.mcap" in md
