@@ -39,7 +39,11 @@ LIMITS: dict[str, tuple[int, str]] = {
     "max_epoch_iterations": (_INT63, "compared with numpy int64 counts"),
     "seed": (_INT63, "recorded as uint64 (RunStarted.seed) and shown as int64 by the Rerun view"),
     "threads": (1024, "a thread pool larger than any machine's cores only adds overhead"),
+    "eval_episodes": (10_000_000, "as gaps replay evaluate: its standard error is then below 0.03% of the "
+                      "returns' spread"),
 }
+MAX_EVAL_EPISODES = LIMITS["eval_episodes"][0]
+MAX_SIGMA = 1e150  # sigma^2 (the policy's variance, and J's noise terms) must stay finite in float64
 # Settings that cannot change what a run computes (only how fast): `gaps replay diff` reports them apart.
 RESULT_NEUTRAL = ("threads",)
 # Settings added after records of format 1 were first written, with the value that does what those
@@ -155,6 +159,8 @@ class Config:
             (self.horizon is None or self.horizon >= 1, f"horizon (H) must be >= 1; got {self.horizon}"),
             (self.gamma is None or 0 < self.gamma <= 1, f"gamma must be in (0, 1]; got {self.gamma}"),
             (self.sigma > 0 and math.isfinite(self.sigma), f"sigma must be > 0; got {self.sigma}"),
+            (self.sigma <= MAX_SIGMA, f"sigma must be <= {MAX_SIGMA:g} (its square must be a finite float64); "
+             f"got {self.sigma}"),
             (self.step_size is None or (self.step_size > 0 and math.isfinite(self.step_size)),
              f"step size must be > 0; got {self.step_size}"),
             (0 <= self.adam_beta1 < 1 and 0 <= self.adam_beta2 < 1, "Adam betas must be in [0, 1)"),

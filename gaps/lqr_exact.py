@@ -12,6 +12,10 @@ import numpy as np
 from gaps.envs import LQR
 
 
+class NotComputable(ValueError):
+    """J does not fit in float64 (e.g. a sigma so large that the state's variance overflows)."""
+
+
 def _as_gain(env: LQR, K) -> np.ndarray:
     """Accept K as (dA, dS) or flat, so the optimizer's flat vector can be passed directly."""
     K = np.asarray(K, dtype=float)
@@ -31,15 +35,19 @@ def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float, offse
     K = _as_gain(env, K)
     k0 = np.zeros(env.action_dim) if offset is None else np.asarray(offset, dtype=float).reshape(env.action_dim)
     F = env.A + env.B @ K
-    noise = sigma**2 * env.B @ env.B.T
-    action_noise = sigma**2 * np.trace(env.R)
+    variance = np.float64(sigma) ** 2  # (numpy: inf on overflow, where Python's float raises)
+    noise = variance * env.B @ env.B.T
+    action_noise = variance * np.trace(env.R)
     m, S = env.s0_mean.astype(float), env.s0_cov.astype(float)
     J = 0.0
-    for t in range(horizon):
-        a = K @ m + k0
-        r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + a @ env.R @ a) - action_noise
-        J += gamma**t * r
-        m, S = F @ m + env.B @ k0, F @ S @ F.T + noise
+    with np.errstate(over="ignore", invalid="ignore"):
+        for t in range(horizon):
+            a = K @ m + k0
+            r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + a @ env.R @ a) - action_noise
+            J += gamma**t * r
+            m, S = F @ m + env.B @ k0, F @ S @ F.T + noise
+    if not np.isfinite(J):
+        raise NotComputable(f"not computable in float64 (sigma {sigma:g}, horizon {horizon}: it overflows)")
     return float(J)
 
 

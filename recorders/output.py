@@ -108,6 +108,75 @@ def _open_locked_original(path: Path):
     raise OutputBusy(f"{path} keeps being replaced by another process; refusing to replace it")
 
 
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name[:100]}."
+
+
+_TMPFILE_WORKS: dict[str, bool] = {}  # folder -> whether O_TMPFILE + link works there
+
+
+def _new_locked_file(folder: Path) -> int | None:
+    """A new, locked file without a name in `folder` (Linux O_TMPFILE; linked to its name by the
+    caller through /proc/self/fd), or None where that does not work (then the caller creates the
+    named file and locks it right after)."""
+    if fcntl is None or not hasattr(os, "O_TMPFILE") or not os.path.isdir("/proc/self/fd"):
+        return None
+    try:
+        fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError:  # (a file system without O_TMPFILE: EOPNOTSUPP, EISDIR ...)
+        _TMPFILE_WORKS[str(folder)] = False
+        return None
+    _lock(fd)
+    _TMPFILE_WORKS[str(folder)] = True
+    return fd
+
+
+def _link_unnamed(fd: int, path: Path) -> None:
+    """Give the O_TMPFILE file `fd` the name `path` (linkat(..., AT_SYMLINK_FOLLOW): os.link uses
+    linkat only with a directory descriptor)."""
+    folder = os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        os.link(f"/proc/self/fd/{fd}", path.name, dst_dir_fd=folder, follow_symlinks=True)
+    finally:
+        os.close(folder)
+
+
+def remove_stale_temporaries(path: Path, keep: Path | None = None) -> list[Path]:
+    """Remove the temporary files of `path` (.NAME.<8 hex>.tmp beside it) that no writer holds:
+    each is locked by its writer until it is published or removed, so one nobody holds was left by
+    a writer that died. Returns what was removed."""
+    prefix = _temp_prefix(path)
+    removed = []
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return removed
+    for name in names:
+        middle = name[len(prefix):-len(".tmp")]
+        if not (name.startswith(prefix) and name.endswith(".tmp") and len(middle) == 8
+                and all(c in "0123456789abcdef" for c in middle)):
+            continue
+        temp = path.with_name(name)
+        if keep is not None and temp == keep:
+            continue
+        try:
+            fd = os.open(temp, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            continue
+        try:
+            st = os.fstat(fd)
+            if stat.S_ISREG(st.st_mode) and fcntl is not None and _lock(fd):
+                now = os.stat(temp, follow_symlinks=False)
+                if (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+                    os.unlink(temp)
+                    removed.append(temp)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+    return removed
+
+
 class OutputFile:
     """A file being written by this process, published at `path` when the caller decides (see the module doc)."""
 
@@ -127,16 +196,41 @@ class OutputFile:
             return self._fd
         if self._closed:
             raise ValueError(f"{self.path}: the output is closed")
-        for _ in range(100):
-            temp = self.path.with_name(f".{self.path.name[:100]}.{secrets.token_hex(4)}.tmp")
-            try:
-                fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
-            except FileExistsError:
-                continue
-            _lock(fd)  # new and not yet visible at `path`: nobody else can hold it
-            self._fd, self.temp_path = fd, temp
-            return fd
-        raise OSError(errno.EEXIST, "no free temporary name", str(self.path.parent))  # pragma: no cover
+        locked_first = _new_locked_file(self.path.parent)  # (Linux: locked before it has a name)
+        try:
+            for _ in range(100):
+                temp = self.path.with_name(f"{_temp_prefix(self.path)}{secrets.token_hex(4)}.tmp")
+                if locked_first is not None:
+                    try:
+                        _link_unnamed(locked_first, temp)
+                    except FileExistsError:
+                        continue
+                    except OSError:  # (e.g. no linkat through /proc here): the named way
+                        _TMPFILE_WORKS[str(self.path.parent)] = False
+                        os.close(locked_first)
+                        locked_first = None
+                        continue
+                    fd, locked_first = locked_first, None
+                else:
+                    try:
+                        fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
+                    except FileExistsError:
+                        continue
+                    _lock(fd)  # new and not yet visible at `path`: nobody else can hold it
+                self._fd, self.temp_path = fd, temp
+                break
+            else:  # pragma: no cover
+                raise OSError(errno.EEXIST, "no free temporary name", str(self.path.parent))
+        finally:
+            if locked_first is not None:
+                os.close(locked_first)
+        # Temporary files of `path` that nobody holds were left by a writer that died (kill -9):
+        # ours to remove. A live writer holds the lock on its temporary file, which it takes
+        # before the file has a name (O_TMPFILE), or -- without O_TMPFILE -- right after; there
+        # the others are removed only while we hold the lock on the file at `path` itself.
+        if _TMPFILE_WORKS.get(str(self.path.parent), False) or self.original is not None:
+            remove_stale_temporaries(self.path, keep=self.temp_path)
+        return self._fd
 
     @classmethod
     def create(cls, path: str | os.PathLike, *, force: bool = False) -> "OutputFile":

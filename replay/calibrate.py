@@ -50,6 +50,7 @@ from gaps.split_test import (
     kahan_norms,
 )
 
+from .memory import refuse_if_too_large
 from .run import Run
 
 NULLS = ("sign-flip", "permute")
@@ -108,31 +109,30 @@ def null_valid_counts(g: SearchGradients, settings: SplitTestSettings, null: str
     k, n, p = g.left.shape
     if k == 0:
         return np.zeros(draws, dtype=np.int64)
+    refuse_if_too_large(8 * draws * n, f"{draws} draws x {n} trajectories", "ask for fewer --draws")  # (the transforms)
     if null == "sign-flip":
         transform = rng.choice(np.array([-1.0, 1.0]), size=(draws, n))
     else:
         transform = rng.permuted(np.tile(np.arange(n), (draws, 1)), axis=1)
-    if null == "sign-flip" and settings.test == "angles":
-        return decision(settings, _sign_flip_angle_test(g, settings, transform > 0), None)[0].sum(axis=-1)
-    if null == "sign-flip":
-        left, right = (g.left, g.right) if g.weights is None else (g.left * g.weights[:, None], g.right * g.weights[:, None])
-        ip = inner_product_test(left, right, g.zero_left, g.zero_right, signs=transform)
-        return decision(settings, None, ip)[0].sum(axis=-1)
-    chunk = max(1, CHUNK_ELEMENTS // max(k * n * p, 1))
+    chunk = max(1, CHUNK_ELEMENTS // max(k * n * p, 1))  # draws at once: memory stays bounded at any --draws
+    weighted = (g.left, g.right) if g.weights is None else (g.left * g.weights[:, None], g.right * g.weights[:, None])
     counts = np.empty(draws, dtype=np.int64)
     for start in range(0, draws, chunk):
         t = transform[start:start + chunk]
         d = len(t)
+        if null == "sign-flip" and settings.test == "angles":
+            counts[start:start + d] = decision(settings, _sign_flip_angle_test(g, settings, t > 0), None)[0].sum(axis=-1)
+            continue
+        if null == "sign-flip":
+            ip = inner_product_test(*weighted, g.zero_left, g.zero_right, signs=t)
+            counts[start:start + d] = decision(settings, None, ip)[0].sum(axis=-1)
+            continue
         left = np.broadcast_to(g.left, (d, k, n, p))
         zero_left = np.broadcast_to(g.zero_left, (d, k, n))
-        if null == "sign-flip":
-            right = g.right[None] * t[:, None, :, None]
-            zero_right = np.broadcast_to(g.zero_right, (d, k, n))
-        else:
-            right = g.right[:, t].transpose(1, 0, 2, 3)  # (d, k, n, p): trajectory i gets t[i]'s
-            zero_right = g.zero_right[:, t].transpose(1, 0, 2)
-            if g.weights is not None:  # pair i weighs w_i; its right gradient keeps its own weight w_t[i]
-                right = right * (g.weights[t] / g.weights[None, :])[:, None, :, None]
+        right = g.right[:, t].transpose(1, 0, 2, 3)  # (d, k, n, p): trajectory i gets t[i]'s
+        zero_right = g.zero_right[:, t].transpose(1, 0, 2)
+        if g.weights is not None:  # pair i weighs w_i; its right gradient keeps its own weight w_t[i]
+            right = right * (g.weights[t] / g.weights[None, :])[:, None, :, None]
         counts[start:start + d] = decide(left, right, zero_left, zero_right, settings, g.weights).sum(axis=-1)
     return counts
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
 import time
@@ -22,7 +23,7 @@ import numpy as np
 from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
-from gaps.lqr_exact import best_linear_policy, expected_return
+from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorder, RecordingExists,
@@ -39,7 +40,8 @@ from .rounding import ULP_BOUND
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import ReportError, report, shown
-from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_out, parse_seeds, plan, sweep
+from .sweep import (EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, SweepWriteError, parse_list, parse_out, parse_seeds,
+                    plan, sweep)
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -501,6 +503,37 @@ class ProgressPrinter:
         pass
 
 
+class DiskProjection:
+    """Once the record holds its first 10 iterations, warn (once) if, at that rate, the whole run
+    would not fit in the free space of the record's folder: a full disk stops the run cleanly
+    (exit 74) and gaps resume continues it, but a researcher would rather know at the start."""
+
+    AFTER = 10
+
+    def __init__(self, recorder: McapRecorder, total: int, command: str) -> None:
+        self.recorder, self.total, self.command, self.said = recorder, total, command, False
+
+    def record(self, event) -> None:
+        if self.said or not isinstance(event, IterationDone) or event.iteration + 1 < self.AFTER:
+            return
+        self.said = True
+        done = self.recorder.iterations_written
+        if not done or self.total <= done:
+            return
+        need = self.recorder.output.position / done * (self.total - done)
+        try:
+            free = shutil.disk_usage(self.recorder.path.parent).free
+        except OSError:
+            return
+        if need > free:
+            print(f"{self.command}: warning: at the rate of its first {done} iterations the record would need about "
+                  f"{need / 1e9:.3g} GB more and {self.recorder.path.parent} has {free / 1e9:.3g} GB free; a full disk "
+                  "stops the run cleanly (exit 74) and gaps resume continues it", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
+
+
 EXPANSION_STOPS = {
     "no valid split": "stopped: an attempt found no valid split (Algorithm 1, line 10)",
     "max splits": "stopped: --max-splits reached",
@@ -523,15 +556,22 @@ def _summary(result, elapsed: float) -> str:
     if c.env.startswith("lqr"):
         env = make_env(c.env)
         if c.algo == "gpomdp":
-            exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
-            lines.append(f"  J of the final policy, exact: {exact:.5g}")
-        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  J of the best linear policy, exact: {best:.5g}")
+            lines.append(f"  J of the final policy, exact: "
+                         f"{_exact(lambda: expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma))}")
+        lines.append(f"  J of the best linear policy, exact: "
+                     f"{_exact(lambda: best_linear_policy(env, c.sigma, c.horizon, c.gamma)[1])}")
     lines.append(f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}")
     if c.algo == "gaps":
         at = f" at iterations {result.split_iterations}" if result.split_iterations else ""
         lines.append(f"  expansions: {result.n_splits}{at}; expansion {EXPANSION_STOPS[result.expansion_stopped]}")
     return "\n".join(lines)
+
+
+def _exact(value) -> str:
+    try:
+        return f"{value():.5g}"
+    except NotComputable as e:
+        return str(e)
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -601,7 +641,7 @@ def _sweep(args: argparse.Namespace) -> int:
                        options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
     except SweepError as e:
         print(f"gaps sweep: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     counts = {s: sum(r.status == s for r in result.runs) for s in ("done", "failed", "interrupted", "pending")}
     print(f"gaps sweep: {counts['done']} of {len(result.runs)} runs done"
           + "".join(f", {n} {s}" for s, n in counts.items() if n and s != "done")
@@ -651,7 +691,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                        options=options, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
     except SweepError as e:
         print(f"gaps reproduce: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     if result.interrupted:
         print(f"gaps reproduce: interrupted; run the same command again to continue ({out / SWEEP_FILE})",
               file=sys.stderr)
@@ -769,9 +809,10 @@ def _run_training(command: str, config: Config, sinks: list, printer: ProgressPr
     mcap = next((s for s in sinks if isinstance(s, McapRecorder)), None)
     stop = StopRequest()
     result, interrupted, diverged, write_error = None, False, None, None
+    watch = [DiskProjection(mcap, config.resolved().iterations, command)] if mcap is not None else []
     with stop:
         try:
-            result = train(config, stop.guard(Tee(*sinks, printer, stop)), start=start)
+            result = train(config, stop.guard(Tee(*sinks, *watch, printer, stop)), start=start)
         except TrainingDiverged as e:
             diverged = str(e)
         except RecordingWriteError as e:

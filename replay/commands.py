@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import io
 import json
 import math
 import sys
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from recorders.mcap_reader import MAGIC, RecordingError, check_integrity
+from recorders.output import OutputFile
 from recorders.platform_info import as_json as platform_json
 from recorders.platform_info import compare as compare_platforms
 from recorders.platform_info import describe as describe_platform
@@ -368,14 +370,22 @@ def refuse_a_record(target: Path, what: str) -> None:
 def cmd_export(args) -> int:
     target = Path(args.csv or args.parquet)
     refuse_a_record(target, "a table")
-    if target.exists() and not args.force:
-        raise FileExistsError(f"{target} exists; refusing to overwrite it (use --force)")
-    with open_run(args.run) as run:
-        table = run.scalars()
-    if args.csv:
-        table.to_csv(target, index=False)
-    else:
-        table.to_parquet(target, index=False)
+    output = OutputFile.create(target, force=args.force)  # (refuses a folder, an existing file without --force)
+    try:
+        with open_run(args.run) as run:
+            table = run.scalars()
+        data = io.BytesIO()
+        if args.csv:
+            data.write(table.to_csv(index=False).encode())
+        else:
+            table.to_parquet(data, index=False)
+        try:  # written beside the target and renamed into place: a full disk leaves nothing behind
+            output.write(data.getbuffer())
+            output.publish()
+        except OSError as e:
+            raise OSError(e.errno, f"{e.strerror or e}; nothing was written", str(target)) from None
+    finally:
+        output.close()
     if not args.json:
         print(f"wrote {target}: {len(table)} iterations x {len(table.columns)} columns")
     else:

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from gaps.config import MAX_EVAL_EPISODES
 from gaps.envs import env_preset, make_env
 from gaps.evaluate import evaluate as rollout_evaluation
 from gaps.train import evaluation_key
 
 from .run import Run
 
-MAX_EPISODES = 10_000_000
+MAX_EPISODES = MAX_EVAL_EPISODES  # (the cap of gaps train --eval-episodes too)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from gaps.envs import make_env
-from gaps.lqr_exact import best_linear_policy
+from gaps.lqr_exact import NotComputable, best_linear_policy
 from recorders.mcap_reader import RecordingError
 from recorders.output import OutputFile
 
@@ -141,7 +141,10 @@ def t_interval(values: list[float]) -> tuple[float, float, float]:
 def exact_best_linear(env: str, config: dict) -> float | None:
     if not env.startswith("lqr"):
         return None
-    _, best = best_linear_policy(make_env(env), config["sigma"], config["horizon"], config["gamma"])
+    try:
+        _, best = best_linear_policy(make_env(env), config["sigma"], config["horizon"], config["gamma"])
+    except NotComputable:  # (shown as "—": not computable in float64)
+        return None
     return float(best)
 
 

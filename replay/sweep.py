@@ -16,12 +16,14 @@ cluster writes the same records as one on local processes.
 
 from __future__ import annotations
 
+import errno
 import json
 import multiprocessing
 import os
 import shutil
 import signal
 import socket
+import stat
 import sys
 import tempfile
 import threading
@@ -47,11 +49,17 @@ from recorders.schema import log_time
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.rerun_view import to_rerun
 
+from .reaper import Reaper, children
 from .resume import NothingToResume, NotStarted, ResumeError, prepare_resume
 from .run import open_run
 
 EXECUTORS = ("local", "ray")
 MAX_SEEDS = 10_000
+MAX_WORKERS = 4096  # runs at once; more than any machine has cores (and Python's pools can hold)
+MAX_SWEEP_FILE = 256 << 20  # bytes: far above a sweep.json of MAX_SEEDS seeds x a dozen (env, algo) pairs
+RESERVE = ".sweep-reserve"  # room kept for the last sweep.json when the disk fills up
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
+PARENT_GRACE_S = 3.0  # a worker whose sweep died (kill -9) stops after its iteration, or is ended this long after
 # Settings that cannot change what a run records (the engine is bit-identical at any thread count).
 NOT_RESULT_SETTINGS = ("threads",)
 SWEEP_FILE = "sweep.json"
@@ -61,6 +69,11 @@ WORKER_DIED = ("a worker process died (killed, e.g. out of memory) and the runs 
 
 class SweepError(ValueError):
     """A sweep that cannot start; the message is one line for the user."""
+
+
+class SweepWriteError(SweepError):
+    """The sweep stopped because its folder could not be written (a full disk, an I/O error):
+    sweep.json says where every run stands, the records read up to their last complete iteration."""
 
 
 def parse_list(text: str, what: str) -> list[str]:
@@ -155,13 +168,15 @@ def result_settings(config: Config) -> dict:
 
 @dataclass
 class Existing:
-    state: str  # "missing", "done", "incomplete" or "differs"
+    state: str  # "missing", "done", "incomplete", "differs" or "link" (a symbolic link to nothing)
     detail: str = ""
     iterations: int = 0  # complete iterations recorded
     summary: dict = field(default_factory=dict)  # for "done": the run's status line
 
 
 def existing(spec: RunSpec) -> Existing:
+    if spec.path.is_symlink() and not spec.path.exists():
+        return Existing("link", f"a symbolic link to a missing file ({os.readlink(spec.path)})")
     if not spec.path.exists():
         return Existing("missing")
     try:
@@ -248,9 +263,12 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
     outcome = {"status": "failed", "error": "", "resumed": False}
     fresh = None
     try:
-        state = "missing" if force else existing(RunSpec(config, path)).state
+        found = existing(RunSpec(config, path))
+        state = "missing" if force else found.state
         if state == "differs":
             raise SweepError(f"{path} holds a run with other settings")
+        if state == "link":
+            raise SweepError(f"{path} is {found.detail}; refusing to replace it (--force replaces the link)")
         if state == "incomplete":
             try:
                 res = prepare_resume(path, command_line=command_line)
@@ -297,6 +315,7 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
     except Exception as e:  # a failed run is reported; the sweep goes on with the others
         first = str(e).splitlines()[0] if str(e) else ""
         outcome["error"] = f"{type(e).__name__}: {first}"[:500]
+        outcome["write_error"] = isinstance(e, OSError) and e.errno in WRITE_ERRNOS  # (the sweep stops: a full disk)
         outcome["traceback"] = traceback.format_exc(limit=8)[-4000:]
         if not isinstance(e, SweepError):  # (a record that ended early, e.g. diverged; not one left alone)
             _recorded(path, outcome)
@@ -320,7 +339,7 @@ def _recorded(path: Path, outcome: dict) -> None:
 _WORKER_STOP = None  # the sweep's stop event, in a local worker process
 
 
-def _init_local_worker(stop) -> None:
+def _init_local_worker(stop, parent: int) -> None:
     global _WORKER_STOP
     _WORKER_STOP = stop
     # A signal to the sweep's process group (Ctrl-C, kill -TERM -PGID, a closed terminal's SIGHUP)
@@ -328,6 +347,38 @@ def _init_local_worker(stop) -> None:
     # the event: the worker leaves the group (and ignores Ctrl-C until it has).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.setsid()
+    watch_parent(parent)
+
+
+def watch_parent(parent: int, grace: float = PARENT_GRACE_S) -> threading.Thread:
+    """End this worker soon after the sweep process `parent` is gone (kill -9 leaves its workers
+    orphaned, in their own session): `StopWhenSet` stops the run cleanly after its iteration, and
+    a thread here ends the process `grace` seconds later if it still runs -- inside a long
+    iteration or evaluation (the record then reads up to its last complete iteration, as after
+    any kill, and the next sweep continues it). On Linux the kernel tells at once
+    (PR_SET_PDEATHSIG, a signal that only wakes the thread); elsewhere the thread looks every
+    0.2 s."""
+    gone = threading.Event()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes  # noqa: PLC0415
+
+            signal.signal(signal.SIGUSR1, lambda *_: gone.set())
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGUSR1, 0, 0, 0)
+        except (OSError, AttributeError, ValueError):
+            pass  # the thread's own look is enough
+
+    def watch() -> None:
+        while os.getppid() == parent:  # (the signal also comes when the thread that started us ends)
+            gone.wait(0.2)
+            gone.clear()
+        time.sleep(grace)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    thread = threading.Thread(target=watch, name="gaps-parent-watch", daemon=True)
+    thread.start()
+    return thread
 
 
 def _run_local(spec: dict, options: dict, command_line: list[str], force: bool, parent: int) -> dict:
@@ -366,7 +417,7 @@ class LocalExecutor:
 
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(self.workers, mp_context=self.context, initializer=_init_local_worker,
-                                   initargs=(self.stop,))
+                                   initargs=(self.stop, os.getpid()))
 
     def submit(self, spec: dict, options: dict, command_line: list[str], force: bool):
         try:
@@ -415,9 +466,14 @@ class RayExecutor:
         self.started_here = not ray.is_initialized()
         if address not in (None, "auto") and self.started_here:
             _check_reachable(address)
+        self._reaper = Reaper(None)
         try:
             if address is None:
+                before = children(os.getpid()) if self.started_here else set()
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+                # What ray.init started here (its node processes) ends with this process, and so
+                # does all they start: ended by the reaper, also after a kill -9 of the sweep.
+                self._reaper = Reaper.start(children(os.getpid()) - before)
             elif self.started_here:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
         except Exception as e:  # ConnectionError, ValueError, RuntimeError, ...
@@ -428,7 +484,11 @@ class RayExecutor:
         self.task = ray.remote(num_cpus=1, max_retries=3,
                                runtime_env={"env_vars": pinned} if pinned else None)(run_one)
         self.workers = workers
-        self._check_storage(out)
+        try:
+            self._check_storage(out)
+        except BaseException:
+            self.shutdown()
+            raise
 
     def _check_storage(self, out: Path) -> None:
         """Every node must be able to write the sweep's directory."""
@@ -466,20 +526,40 @@ class RayExecutor:
     def shutdown(self, now: bool = False) -> None:
         if self.started_here:
             self.ray.shutdown()
+        self._reaper.stop()  # (what Ray leaves behind: its agents outlive ray.shutdown by seconds)
+
+
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # and an empty SETTINGS frame
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
-    """Ray waits minutes for an address that does not answer; ask it first, briefly."""
+    """Ray waits minutes for an address that does not answer; ask it first, briefly: a Ray head
+    (its GCS, or a Ray Client server for ray://) is a gRPC server, which answers the HTTP/2
+    connection preface with its SETTINGS frame at once. Refused unless it does within `timeout`."""
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise SweepError(f"--ray-address must be HOST:PORT (e.g. 127.0.0.1:6379) or auto; got {address!r}")
+    deadline = time.monotonic() + timeout
+    hint = "give HOST:PORT of its head node (ray start --head prints it) or auto"
     try:
-        with socket.create_connection((host, int(port)), timeout=timeout):
-            pass
+        with socket.create_connection((host, int(port)), timeout=timeout) as conn:
+            conn.sendall(HTTP2_PREFACE)
+            reply = b""
+            while len(reply) < 9:
+                conn.settimeout(max(deadline - time.monotonic(), 0.01))
+                part = conn.recv(9 - len(reply))
+                if not part:
+                    break
+                reply += part
+    except socket.timeout:
+        raise SweepError(f"cannot reach a Ray cluster at {address!r}: it does not answer (nothing within "
+                         f"{timeout:g} s); {hint}") from None
     except (OSError, ValueError) as e:
         why = e.strerror if isinstance(e, OSError) and e.strerror else str(e) or type(e).__name__
-        raise SweepError(f"cannot reach a Ray cluster at {address!r} ({why}); give HOST:PORT of its head node "
-                         "(ray start --head prints it) or auto") from None
+        raise SweepError(f"cannot reach a Ray cluster at {address!r} ({why}); {hint}") from None
+    if len(reply) < 9 or reply[3] != 4:  # (frame type 4: SETTINGS)
+        raise SweepError(f"cannot reach a Ray cluster at {address!r}: what answers there is not a Ray head "
+                         f"(no gRPC server); {hint}")
 
 
 def _probe_directory(out: str, node: str) -> str:
@@ -510,37 +590,124 @@ class RunStatus:
 class SweepFile:
     """DIR/sweep.json, rewritten atomically at every change. Runs of earlier sweeps into the same
     DIR that this one does not include are kept (with their last known status), and the earlier
-    command lines are listed in `earlier_command_lines`."""
+    command lines are listed in `earlier_command_lines`.
+
+    The earlier file is read only if it is a regular file of a sane size (never through a link,
+    a FIFO or a device); one that cannot be read whole (not JSON, too deep, wrong types) is
+    moved aside to sweep.json.broken-<time>, what it holds of use is carried over, and `note`
+    says so. `reserve()` keeps room for the last write: when the disk fills up, `write(final=True)`
+    first frees it, so that sweep.json still ends up saying where every run stands."""
 
     def __init__(self, out: Path, command_line: list[str], executor: str, workers: int, options: RecordOptions) -> None:
         self.path = out / SWEEP_FILE
         self.head = {"command_line": " ".join(command_line), "created_unix": time.time(), "executor": executor,
                      "workers": workers, "record_options": asdict(options)}
         self.earlier: list[dict] = []
-        try:
-            previous = json.loads(self.path.read_text())
-            earlier = [r for r in previous.get("runs", []) if isinstance(r, dict) and isinstance(r.get("name"), str)]
+        self.note = ""
+        self._size = 0
+        previous, why = _read_sweep_file(self.path)
+        if previous is not None:
+            runs = previous.get("runs", [])
+            runs = runs if isinstance(runs, list) else []
+            self.earlier = [r for r in runs if isinstance(r, dict) and isinstance(r.get("name"), str)]
             history = previous.get("earlier_command_lines", [])
             history = (history if isinstance(history, list) else []) + [previous.get("command_line", "")]
-            self.earlier, self.head["earlier_command_lines"] = earlier, [c for c in history if isinstance(c, str) and c]
-        except (OSError, ValueError, AttributeError, TypeError):
-            pass  # none yet, or unreadable (e.g. edited by hand): this sweep starts it afresh
+            self.head["earlier_command_lines"] = [c for c in history if isinstance(c, str) and c]
+            if len(self.earlier) < len(runs) or len(self.head["earlier_command_lines"]) < len(history) or \
+                    not isinstance(previous.get("runs", []), list):
+                why = "parts of it are not what a sweep.json holds"
+        if why:
+            aside = _move_aside(self.path)
+            kept = "; its command lines and runs are carried over" if previous is not None else ""
+            self.note = f"{self.path} could not be read whole ({why}): moved to {aside.name}{kept}"
 
-    def write(self, runs: list[RunStatus]) -> None:
+    def reserve(self) -> None:
+        """Keep room (a hidden file beside sweep.json) for the last write; OSError if there is none."""
+        size = max(1 << 20, 4 * self._size)
+        fd = os.open(self.path.with_name(RESERVE), os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o600)
+        try:
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except (AttributeError, OSError) as e:  # (a file system without fallocate: write the bytes)
+                if isinstance(e, OSError) and e.errno in WRITE_ERRNOS:
+                    raise
+                os.ftruncate(fd, 0)
+                for _ in range(size >> 16):
+                    os.write(fd, bytes(1 << 16))
+        finally:
+            os.close(fd)
+
+    def release(self) -> None:
+        self.path.with_name(RESERVE).unlink(missing_ok=True)
+
+    def write(self, runs: list[RunStatus], final: bool = False) -> None:
         mine = [r.as_dict() for r in runs]
         names = {r["name"] for r in mine}
         every = [r for r in self.earlier if r["name"] not in names] + mine
         doc = {**self.head, "updated_unix": time.time(), "runs": every,
                "counts": {s: sum(r.get("status") == s for r in every)
                           for s in ("done", "running", "pending", "failed", "interrupted")}}
+        text = json.dumps(doc, indent=1, allow_nan=False, default=_json_default)
+        if final:
+            self.release()
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".sweep-", suffix=".json")
         try:
             with os.fdopen(fd, "w") as f:
-                json.dump(doc, f, indent=1, allow_nan=False, default=_json_default)
+                f.write(text)
             os.replace(tmp, self.path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        self._size = len(text)
+
+
+def _read_sweep_file(path: Path) -> tuple[dict | None, str]:
+    """(the earlier sweep.json, '') if it can be read; (None, why not) if it cannot; (None, '')
+    if there is none. SweepError for what must not be read or replaced at all."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        return None, ""
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise SweepError(f"{path} is a symbolic link; refusing to read it or replace it (remove the link, "
+                             "or use another --out)") from None
+        raise SweepError(f"cannot read {path}: {e.strerror or e}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise SweepError(f"cannot write {path}: it is a directory")
+        raise SweepError(f"{path} is not a regular file (a FIFO or a device); refusing to read it or replace it")
+    with os.fdopen(fd, "rb") as f:
+        if st.st_size > MAX_SWEEP_FILE:
+            return None, f"{st.st_size} bytes, more than a sweep.json holds"
+        data = f.read(MAX_SWEEP_FILE + 1)
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError, UnicodeDecodeError) as e:  # (RecursionError: '[' * 10**5)
+        return None, f"not JSON: {type(e).__name__}"
+    if not isinstance(doc, dict):
+        return None, "not a JSON object"
+    return doc, ""
+
+
+def _move_aside(path: Path) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    for n in range(1000):
+        aside = path.with_name(f"{path.name}.broken-{stamp}" + (f"-{n}" if n else ""))
+        try:
+            os.link(path, aside)  # (never over an existing file)
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links here: check, then rename
+            if os.path.lexists(aside):
+                continue
+            os.rename(path, aside)
+            return aside
+        os.unlink(path)
+        return aside
+    raise SweepError(f"cannot move {path} aside")  # pragma: no cover
 
 
 def _json_default(x):
@@ -681,15 +848,25 @@ def sweep(
     stream=sys.stderr,
     quiet: bool = False,
 ) -> SweepResult:
-    """Run every spec not already complete in `out`; see the module docstring."""
+    """Run every spec not already complete in `out`; see the module docstring. One sweep at a time
+    writes into `out` (it is locked); a full disk stops the sweep with `SweepWriteError`."""
     command_line = command_line or ["gaps", "sweep"]
-    if workers < 1:
-        raise SweepError(f"--workers must be >= 1; got {workers}")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise SweepError(f"--workers must be in 1..{MAX_WORKERS}; got {workers}")
     if executor not in EXECUTORS:
         raise SweepError(f"--executor must be one of {', '.join(EXECUTORS)}; got {executor!r}")
     if executor == "ray" and ray_address not in (None, "auto"):
         _check_reachable(ray_address)  # before anything else: fail fast
     _check_directory(out)
+    lock = _lock_folder(out)
+    try:
+        return _sweep(specs, out, workers, executor, ray_address, options, force, command_line, stream, quiet)
+    finally:
+        os.close(lock)
+
+
+def _sweep(specs, out, workers, executor, ray_address, options, force, command_line, stream, quiet) -> SweepResult:
+    _remove_leftovers(out)
     runs = [RunStatus(s) for s in specs]
     remaining = {}
     for r in runs:
@@ -697,6 +874,9 @@ def sweep(
         if found.state == "differs" and not force:
             raise SweepError(f"{r.spec.path} exists with other settings ({found.detail}); refusing to overwrite it "
                              "(--force re-runs it, or use another --out)")
+        if found.state == "link" and not force:
+            raise SweepError(f"{r.spec.path} is {found.detail}; refusing to replace it (--force replaces the link, "
+                             "or use another --out)")
         if found.state == "done" and not force:
             r.status, r.summary = "done", found.summary
         else:
@@ -707,62 +887,147 @@ def sweep(
         sizes = projected_bytes([r.spec for r in todo], remaining, options, out)
         need, free = sum(sizes.values()), shutil.disk_usage(out).free
         _say(stream, quiet, f"gaps sweep: {len(runs)} runs ({len(runs) - len(todo)} already complete), "
-             f"{executor} executor, {workers} workers; projected record size {need / 1e9:.2f} GB "
-             f"({free / 1e9:.1f} GB free in {out})")
+             f"{executor} executor, {workers} workers; projected record size {_size(need)} "
+             f"({_size(free)} free in {out})")
         if need > 0.95 * free:
-            raise SweepError(f"the records would need about {need / 1e9:.1f} GB and {out} has {free / 1e9:.1f} GB free; "
+            raise SweepError(f"the records would need about {_size(need)} and {out} has {_size(free)} free; "
                              "--record-batches searches keeps the samples only where a split search ran")
     sweep_file = SweepFile(out, command_line, executor, workers, options)
+    if sweep_file.note:
+        _say(stream, False, f"gaps sweep: note: {sweep_file.note}")
     try:
         sweep_file.write(runs)
+        sweep_file.reserve()
     except OSError as e:  # (before any run starts)
-        raise SweepError(f"cannot write {sweep_file.path}: {e.strerror or e}") from None
+        sweep_file.release()
+        kind = SweepWriteError if e.errno in WRITE_ERRNOS else SweepError
+        raise kind(f"cannot write {sweep_file.path}: {e.strerror or e}") from None
+    try:
+        return _run_all(runs, todo, out, workers, executor, ray_address, options, force, command_line, sweep_file,
+                        stream, quiet)
+    finally:
+        sweep_file.release()
+
+
+def _run_all(runs, todo, out, workers, executor, ray_address, options, force, command_line, sweep_file, stream,
+             quiet) -> SweepResult:
     progress = Progress(len(runs), len(runs) - len(todo), workers, stream, quiet)
     t0 = time.monotonic()
-    interrupted = False
+    interrupted, disk = False, None
     if todo:
         with _interrupts_stop():
             pool = LocalExecutor(workers) if executor == "local" else RayExecutor(workers, ray_address, out)
             try:
-                interrupted = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
+                interrupted, disk = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
             finally:
                 pool.shutdown(now=interrupted == "now")
     progress.close()
-    sweep_file.write(runs)
+    try:
+        sweep_file.write(runs, final=disk is not None)
+    except OSError as e:
+        if e.errno not in WRITE_ERRNOS:
+            raise
+        disk = disk or f"cannot write {sweep_file.path}: {e.strerror or e}"
+        raise SweepWriteError(f"{disk}; {sweep_file.path} could not be brought up to date either") from None
+    if disk is not None:
+        pending = sum(r.status == "pending" for r in runs)
+        raise SweepWriteError(f"{disk}; the sweep stopped ({pending} runs not started); {sweep_file.path} says "
+                              "where every run stands: make room and run the same sweep again to continue")
     return SweepResult(runs, bool(interrupted), time.monotonic() - t0)
 
 
+def _size(n: float) -> str:
+    """Bytes for people: 870 kB, 12.4 MB, 3.2 GB (the sweep's projections range over all of these)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{int(n)} bytes"
+
+
+def _lock_folder(out: Path) -> int:
+    """An exclusive lock on the sweep's folder itself (flock on the directory: nothing is left
+    behind, and the kernel releases it when the sweep dies), held for the whole sweep."""
+    fd = os.open(out, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        import fcntl  # noqa: PLC0415 - POSIX; elsewhere the folder is not locked
+
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except ImportError:  # pragma: no cover
+        pass
+    except BlockingIOError:
+        os.close(fd)
+        raise SweepError(f"another gaps sweep is writing into {out} (it holds the folder); refusing to run a second "
+                         "one there at once: wait for it, or use another --out") from None
+    return fd
+
+
+def _remove_leftovers(out: Path) -> None:
+    """Files only a sweep makes in its folder, left by one killed (-9) while it had them: its size
+    probes, a half-written sweep.json and the write checks. (No other sweep runs here: we hold
+    the folder; a record's own temporaries are removed by its next writer.)"""
+    for pattern in (".estimate-*.mcap", ".sweep-*.json", ".write-check-*"):
+        for leftover in out.glob(pattern):
+            if leftover.is_file() and not leftover.is_symlink():
+                leftover.unlink(missing_ok=True)
+
+
 def _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress):
+    """Run `todo` on `pool`; returns (interrupted: False, True or "now", the full-disk error or None).
+    A full disk (a run's record or sweep.json could not be written) stops the sweep as Ctrl-C
+    does: no run is started, the running ones stop after their iteration."""
     queue = list(todo)
     running: dict = {}
     stopping = False
+    disk: list[str] = []  # the first write error, once the disk is full
     opts = asdict(options)
+
+    def write() -> None:
+        if disk:
+            return  # (the last write, with the room kept for it, comes when the runs have stopped)
+        try:
+            sweep_file.write(runs)
+        except OSError as e:
+            if e.errno not in WRITE_ERRNOS:
+                raise
+            stop_for(f"cannot write {sweep_file.path}: {e.strerror or e}")
+
+    def stop_for(error: str) -> None:
+        nonlocal stopping
+        disk.append(error)
+        if not stopping:
+            stopping = True
+            _say(progress.stream, False, f"\ngaps sweep: stopping: {error}; the running runs stop after their "
+                 "current iteration, the rest stay pending")
+            pool.request_stop(list(running))
+
     while running or (queue and not stopping):
         try:
             while queue and len(running) < pool.workers and not stopping:
                 r = queue.pop(0)
                 r.status = "running"
                 running[pool.submit(r.spec.as_dict(), opts, command_line, force)] = r
-                sweep_file.write(runs)
+                write()
             for handle, outcome in pool.wait_any(list(running), timeout=1.0):
                 r = running.pop(handle)
                 r.status, r.error = outcome.get("status", "failed"), outcome.get("error", "")
                 r.summary = {k: outcome[k] for k in ("iterations", "final_J", "eval_episodes", "params", "splits",
                                                      "wall_time_s", "resumed") if k in outcome}
                 progress.run_finished(r)
-                sweep_file.write(runs)
+                if outcome.get("write_error"):
+                    stop_for(f"{r.spec.path.name}: {r.error}")
+                write()
             progress.bar(len(running))
         except KeyboardInterrupt:
             if stopping:  # a second Ctrl-C: stop now (records stay readable and resumable)
                 for r in running.values():
                     r.status, r.error = "interrupted", "stopped at once by a second Ctrl-C"
-                sweep_file.write(runs)
-                return "now"
+                write()
+                return "now", disk[0] if disk else None
             stopping = True
             _say(progress.stream, False, "\ngaps sweep: stopping: the running runs finish their current iteration "
                  "(Ctrl-C again to stop at once); the rest stay pending")
             pool.request_stop(list(running))
-    return stopping
+    return stopping and not disk, disk[0] if disk else None
 
 
 class _interrupts_stop:

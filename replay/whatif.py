@@ -16,6 +16,7 @@ from gaps.pooling import pool_window
 from gaps.split_search import SplitSearchResult, evaluate_candidates, evaluate_thresholds, region_steps, sample_candidates
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 
+from .memory import available, refuse_if_too_large
 from .run import Run
 
 
@@ -129,17 +130,21 @@ def whatif(
     in_region = region_steps(batch, region)
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
     same_place = region == s.result.region and axis == s.result.axis
+    trajectories = batch.n if pool is None else pool.batch.n  # (a pooled search holds the window's trajectories)
     if all_states:
         steps = np.argwhere(in_region).astype(np.int64)
+        _refuse_what_does_not_fit(len(steps), trajectories, p, "--all-states")
         result = evaluate_candidates(batch, grad, region, p, axis, steps, settings, pool)
         label = f"all {len(steps)} visited states in the region"
     elif grid is not None:
         x = batch.states[:, :-1, axis][in_region]
+        _refuse_what_does_not_fit(grid, trajectories, p, f"--grid {grid}")
         thresholds = np.linspace(x.min(), x.max(), grid + 1)[:-1] if len(x) else np.zeros(0)
         result = evaluate_thresholds(batch, grad, region, p, axis, thresholds, settings, pool=pool)
         label = f"grid of {grid} thresholds over the visited range"
     elif candidates is not None or not same_place:
         count = s.settings.candidates if candidates is None else candidates
+        _refuse_what_does_not_fit(count, trajectories, p, f"--candidates {count}")
         steps = sample_candidates(in_region, c.gamma, count, rng)
         result = evaluate_candidates(batch, grad, region, p, axis, steps, settings, pool)
         label = f"{count} candidates sampled with seed {seed}"
@@ -151,6 +156,18 @@ def whatif(
     pooled = () if pool is None else tuple(int(j) for j in pool.info.iterations)
     return WhatIf(search_index, k, region, axis, alpha, label, s.result, result, flips, same, s.settings.min_angles,
                   settings.test, settings.correction, s.settings.test, s.settings.correction, window, pooled, note)
+
+
+BYTES_PER_CANDIDATE_TRAJECTORY = (60, 80)  # + per parameter of a region: a search's peak memory, measured
+
+
+def _refuse_what_does_not_fit(candidates: int, trajectories: int, p: int, flag: str) -> None:
+    """A search holds every candidate's per-trajectory left and right gradients and test terms at
+    once (measured: 60 + 80 P bytes per candidate and trajectory, P parameters per region)."""
+    per = trajectories * (BYTES_PER_CANDIDATE_TRAJECTORY[0] + BYTES_PER_CANDIDATE_TRAJECTORY[1] * p)
+    have, _ = available()
+    refuse_if_too_large(candidates * per, f"{flag} ({candidates} candidates x {trajectories} trajectories)",
+                        f"at most about {max(have // per, 1)} candidates fit")
 
 
 def plot_whatif(w: WhatIf, path) -> None:

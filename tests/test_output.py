@@ -276,7 +276,7 @@ def test_iterations_written_counts_only_what_is_on_disk(tmp_path):
 def test_publish_without_hard_links_still_never_overwrites(tmp_path, monkeypatch):
     import recorders.output as output
 
-    def no_links(src, dst):
+    def no_links(src, dst, **kw):  # (also the linkat that names an O_TMPFILE file)
         raise OSError(errno.EPERM, "hard links not supported here")
 
     monkeypatch.setattr(output.os, "link", no_links)

@@ -14,11 +14,14 @@ import json
 import os
 import random
 import re
+import resource
 import shlex
 import shutil
+import signal
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +43,7 @@ GAPS = [sys.executable, "-m", "replay.cli"]
 
 
 def gaps(*args, timeout=300, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([*GAPS, *args], capture_output=True, text=True, timeout=timeout, env=ENV, **kw)
+    return subprocess.run([*GAPS, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=ENV, **kw)
 
 
 def one_line_error(done: subprocess.CompletedProcess) -> str:
@@ -244,47 +247,46 @@ def test_report_of_names_that_are_not_utf8_or_break_a_table(three_seeds, tmp_pat
     assert sorted(os.fsencode(Path(r["path"]).name) for r in doc["runs"]) == sorted(os.fsencode(n) for n in names)
 
 
-FILL = ("import os, sys\n"
-        "fd = os.open(os.path.join(sys.argv[1], '.filler'), os.O_WRONLY | os.O_CREAT)\n"
+FILL = ("import glob, os, sys, time\n"
+        "folder, free, after = sys.argv[1], int(sys.argv[2]), sys.argv[3]\n"
+        "while after and not glob.glob(os.path.join(folder, after)):\n"
+        "    time.sleep(0.02)\n"
+        "fd = os.open(os.path.join(folder, '.filler'), os.O_WRONLY | os.O_CREAT)\n"
         "for block in (1 << 16, 4096, 1):\n"
         "    try:\n"
         "        while True:\n"
         "            os.write(fd, bytes(block))\n"
         "    except OSError:\n"
         "        pass\n"
-        "os.ftruncate(fd, max(os.fstat(fd).st_size - int(sys.argv[2]), 0))\n")
-
-FAKE_ENOSPC = ("import errno, os, sys\n"
-               "real, budget = os.write, [int(os.environ['FAKE_ENOSPC_AFTER'])]\n"
-               "def write(fd, data):\n"
-               "    budget[0] -= len(data)\n"
-               "    if budget[0] < 0:\n"
-               "        raise OSError(errno.ENOSPC, 'No space left on device')\n"
-               "    return real(fd, data)\n"
-               "os.write = write\n"
-               "from replay.cli import main\n"
-               "sys.exit(main(sys.argv[1:]))\n")
+        "os.ftruncate(fd, max(os.fstat(fd).st_size - free, 0))\n")
+FULL = ("No space left on device", "File too large")  # (ENOSPC on the tmpfs, EFBIG under RLIMIT_FSIZE)
 
 
-def on_a_full_disk(folder: Path, command: list[str], free: int) -> tuple[subprocess.CompletedProcess, Path]:
-    """Run the gaps `command` ('{folder}' in it: a copy of `folder`) on a file system with `free`
-    bytes left, and return its result and the copy as the command left it. Where a tmpfs can be
-    mounted (a private mount namespace) the copy is on a 64 MB tmpfs filled up to `free` bytes;
-    otherwise the command runs with a fake ENOSPC at the write layer once it has written `free`
-    bytes (os.write, which every output of this project goes through)."""
+def on_a_full_disk(folder: Path, command: list[str], free: int, after: str = "") -> tuple[subprocess.CompletedProcess, Path]:
+    """Run the gaps `command` ('{folder}' in it: a copy of `folder`) where only `free` more bytes
+    can be written, and return its result and the copy as the command left it. Where a tmpfs can
+    be mounted (a private mount namespace), the copy is on a 64 MB tmpfs filled up to `free`
+    bytes -- once a file matching `after` appears in it, if given (the disk fills up while the
+    command runs); elsewhere the command runs under RLIMIT_FSIZE = `free` (writes past it fail
+    with EFBIG, in every process it starts)."""
     left = folder.with_name(folder.name + "-left")
     if not can_mount_tmpfs():
         shutil.copytree(folder, left, symlinks=True)
-        done = subprocess.run([sys.executable, "-c", FAKE_ENOSPC, *[a.replace("{folder}", str(left)) for a in command]],
-                              capture_output=True, text=True, env={**ENV, "FAKE_ENOSPC_AFTER": str(free)}, timeout=600)
+
+        def limit() -> None:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (free, free))
+        done = subprocess.run([*GAPS, *[a.replace("{folder}", str(left)) for a in command]], capture_output=True,
+                              text=True, env=ENV, timeout=600, preexec_fn=limit)
         return done, left
     mnt = folder.with_name(folder.name + "-mnt")
     mnt.mkdir()
     work = mnt / "work"
     gaps_command = " ".join(shlex.quote(a.replace("{folder}", str(work))) for a in [*GAPS, *command])
+    fill = f"{sys.executable} -c {shlex.quote(FILL)} {work} {free} {shlex.quote(after)}"
     script = (f"mount -t tmpfs -o size=64m tmpfs {mnt} && cp -a {shlex.quote(str(folder))} {work} && "
-              f"{sys.executable} -c {shlex.quote(FILL)} {work} {free} && "
-              f"{{ {gaps_command}; echo $? > {mnt}.rc; }}; rm -f {work}/.filler; "  # (the exit code off the tmpfs)
+              + (f"{{ {fill} & }} && " if after else f"{fill} && ")
+              + f"{{ {gaps_command}; echo $? > {mnt}.rc; }}; wait; rm -f {work}/.filler; "  # (the exit code off the tmpfs)
               f"cp -a {work} {shlex.quote(str(left))} && echo gaps-exit-code=$(cat {mnt}.rc)")
     done = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, env=ENV, timeout=600)
     stdout, _, code = done.stdout.rpartition("gaps-exit-code=")
@@ -305,7 +307,7 @@ def test_report_files_are_written_together_or_not_at_all(three_seeds, tmp_path):
         (folder / r.name).write_bytes(r.read_bytes())
     before = snapshot(folder)
     done, left = on_a_full_disk(folder, ["report", "{folder}"], free=4096)
-    assert done.returncode == 74 and "No space left on device" in one_line_error(done)
+    assert done.returncode == 74 and any(full in one_line_error(done) for full in FULL)
     assert snapshot(left) == before
 
 
@@ -325,3 +327,175 @@ def test_a_cut_run_is_left_out_of_its_row_and_counted(three_seeds, tmp_path):
     assert csv_row["seeds"] == "2" and csv_row["cut_runs"] == "1"
     md = (folder / "report.md").read_text()
     assert "| lqr1d | gaps | 2 (+1 cut, left out) |" in md and "lqr1d-gaps-seed2.mcap" in md
+
+
+# -- 4 to 8 and the Minor's link and size message: gaps sweep ---------------------------------------
+
+SWEEP = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--no-rerun", "--quiet"]
+
+
+def test_a_disk_that_fills_up_during_a_sweep_is_exit_74_and_sweep_json_says_where_every_run_stands(tmp_path):
+    """(It was a traceback, OSError [Errno 28] where sweep.json is written, exit 1, and sweep.json
+    said 'running' and 'pending'.) The disk fills up once the first record appears."""
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    done, left = on_a_full_disk(folder, [*SWEEP, "--seeds", "3", "--workers", "1", "--iterations", "400",
+                                         "--eval-episodes", "100", "--out", "{folder}"], free=0, after="*.mcap")
+    assert done.returncode == 74, done.stderr
+    assert any(full in one_line_error(done) for full in FULL) and "sweep.json says where every run stands" in done.stderr
+    doc = json.loads((left / "sweep.json").read_text())
+    statuses = [r["status"] for r in doc["runs"]]
+    assert "running" not in statuses and statuses.count("pending") >= 1 and doc["counts"]["pending"] >= 1
+    for r in doc["runs"]:
+        path = left / Path(r["path"]).name
+        if r["status"] == "pending":
+            assert not path.exists()
+        else:  # what the disk held is kept: every complete iteration reads
+            got = read_recording(path)
+            assert [i.iteration for i in got.iterations] == list(range(len(got.iterations)))
+            assert r["status"] != "done" or got.complete
+    assert not [p.name for p in left.iterdir() if p.name.startswith(".")]  # no reserve, no temporary file
+
+
+def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path):
+    """Two sweeps on one --out both exited 1 and sweep.json said 3 runs 'failed' while all 6
+    records were complete."""
+    out = tmp_path / "out"
+    first = subprocess.Popen([*GAPS, *SWEEP, "--seeds", "2", "--workers", "1", "--iterations", "3000",
+                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        second = gaps(*SWEEP, "--seeds", "2", "--workers", "1", "--iterations", "3000", "--out", str(out))
+        assert second.returncode == 2 and "another gaps sweep is writing into" in one_line_error(second)
+    finally:
+        first.send_signal(signal.SIGINT)  # (it stops after the iteration)
+        first.communicate(timeout=120)
+    assert first.returncode == 130
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["counts"]["failed"] == 0 and "earlier_command_lines" not in doc
+
+
+@pytest.mark.parametrize("content", ["[" * 100_000 + "]" * 100_000, '{"command_line": "gaps sweep A", "runs": 5}'])
+def test_a_broken_sweep_json_is_moved_aside_saying_so_and_its_command_lines_kept(content, tmp_path):
+    """('['*1e5 + ']'*1e5 was a RecursionError traceback; a file of other types was started afresh,
+    its command lines gone.)"""
+    (tmp_path / "sweep.json").write_text(content)
+    done = gaps(*SWEEP[:-1], "--seeds", "1", "--iterations", "2", "--out", str(tmp_path))
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    (aside,) = tmp_path.glob("sweep.json.broken-*")
+    assert aside.read_text() == content and f"moved to {aside.name}" in done.stderr
+    doc = json.loads((tmp_path / "sweep.json").read_text())
+    assert doc["counts"]["done"] == 1
+    if "gaps sweep A" in content:
+        assert doc["earlier_command_lines"] == ["gaps sweep A"]
+
+
+def test_a_sweep_json_that_is_a_link_a_fifo_or_huge_is_not_read(tmp_path):
+    """(sweep.json -> /dev/zero was read to 3.8 GB.) Under a 2 GB address-space limit, so that
+    reading it would fail rather than fill the memory."""
+    def two_gb() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+    args = [*SWEEP, "--seeds", "1", "--iterations", "2", "--out", str(tmp_path)]
+    (tmp_path / "sweep.json").symlink_to("/dev/zero")
+    done = gaps(*args, preexec_fn=two_gb)
+    assert done.returncode == 2 and "sweep.json is a symbolic link" in one_line_error(done)
+    assert os.readlink(tmp_path / "sweep.json") == "/dev/zero" and not list(tmp_path.glob("*.mcap"))
+    (tmp_path / "sweep.json").unlink()
+    os.mkfifo(tmp_path / "sweep.json")
+    done = gaps(*args, preexec_fn=two_gb, timeout=60)
+    assert done.returncode == 2 and "not a regular file" in one_line_error(done)
+    (tmp_path / "sweep.json").unlink()
+    with open(tmp_path / "sweep.json", "wb") as f:  # sparse: 3 GB that take no room
+        f.truncate(3 << 30)
+    done = gaps(*args, preexec_fn=two_gb)
+    assert done.returncode == 0, done.stderr
+    assert "more than a sweep.json holds" in done.stderr and len(list(tmp_path.glob("sweep.json.broken-*"))) == 1
+
+
+def test_a_huge_worker_count_is_refused_before_anything_is_written(tmp_path):
+    """(--workers 99999999999999999999 was an OverflowError traceback, sweep.json left 'pending'.)"""
+    for workers in ("99999999999999999999", "5000"):
+        done = gaps(*SWEEP, "--seeds", "1", "--iterations", "2", "--workers", workers, "--out", str(tmp_path / "o"))
+        assert done.returncode == 2 and "--workers must be in 1..4096" in one_line_error(done)
+    assert not (tmp_path / "o" / "sweep.json").exists()
+
+
+def pids_alive(pids) -> list[int]:
+    alive = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] != "Z":  # (a zombie has ended)
+                    alive.append(pid)
+        except OSError:
+            pass
+    return alive
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+def test_a_worker_ends_soon_after_its_sweep_is_killed_even_inside_a_long_evaluation(tmp_path):
+    """An orphaned worker (own session, stopping only between iterations) went on for 9.5 minutes
+    with --eval-episodes 10^12. Here the sweep is killed (-9) while its worker evaluates 10^7
+    episodes of horizon 100 (minutes of work); the worker must be gone within 20 s."""
+    out = tmp_path / "out"
+    sweep = subprocess.Popen([*GAPS, *SWEEP, "--algo", "gpomdp", "--seeds", "1", "--workers", "1", "--iterations",
+                              "2", "--horizon", "100", "--eval-episodes", "10000000", "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)
+    worker = None
+    try:
+        record, marker = out / "lqr1d-gpomdp-seed0.mcap", out / "lqr1d-gpomdp-seed0.mcap.running"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # the record holds both iterations: it is evaluating
+            try:
+                if len(read_recording(record).iterations) == 2 and marker.exists():
+                    worker = json.loads(marker.read_text())["pid"]
+                    break
+            except (RecordingError, ValueError):
+                pass
+            time.sleep(0.05)
+        assert worker is not None and pids_alive([worker])
+        time.sleep(1.0)  # well inside the evaluation
+        sweep.kill()
+        sweep.communicate(timeout=60)
+        deadline = time.monotonic() + 20
+        while pids_alive([worker]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not pids_alive([worker]), "the orphaned worker still runs"
+        assert len(read_recording(record).iterations) == 2  # the record is as the kill left it
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.communicate()
+        if worker is not None and pids_alive([worker]):
+            os.kill(worker, signal.SIGKILL)
+
+
+def test_a_dangling_link_at_a_record_path_is_refused_and_force_replaces_it(tmp_path):
+    """It said 'created by another process meanwhile', and --force did not fix it."""
+    out = tmp_path / "out"
+    out.mkdir()
+    link = out / "lqr1d-gaps-seed0.mcap"
+    link.symlink_to(tmp_path / "nowhere.mcap")
+    args = [*SWEEP, "--seeds", "1", "--iterations", "3", "--out", str(out)]
+    done = gaps(*args)
+    assert done.returncode == 2 and "symbolic link to a missing file" in one_line_error(done)
+    assert link.is_symlink() and "--force" in done.stderr
+    done = gaps(*args, "--force")
+    assert done.returncode == 0, done.stderr
+    assert not link.is_symlink() and len(read_recording(link).iterations) == 3
+    assert not (tmp_path / "nowhere.mcap").exists()  # replaced, not written through
+
+
+def test_the_sweep_states_small_sizes_in_units_that_show_them(tmp_path):
+    """On a small disk the sweep said '0.0 GB ... 0.0 GB free'."""
+    from replay.sweep import _size
+
+    assert [_size(n) for n in (0, 870, 2_345, 12_400_000, 3.2e9)] == ["0 bytes", "870 bytes", "2.35 kB", "12.4 MB",
+                                                                       "3.2 GB"]
+    done = subprocess.run([*GAPS, "sweep", "--env", "lqr1d", "--algo", "gaps", "--no-rerun", "--seeds", "1",
+                           "--iterations", "3", "--out", str(tmp_path)], capture_output=True, text=True, env=ENV,
+                          timeout=300)
+    assert re.search(r"projected record size [0-9.]+ kB", done.stderr), done.stderr
