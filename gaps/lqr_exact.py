@@ -35,7 +35,10 @@ def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float, offse
     K = _as_gain(env, K)
     k0 = np.zeros(env.action_dim) if offset is None else np.asarray(offset, dtype=float).reshape(env.action_dim)
     F = env.A + env.B @ K
-    variance = np.float64(sigma) ** 2  # (numpy: inf on overflow, where Python's float raises)
+    try:
+        variance = sigma**2
+    except OverflowError:  # (Python's float raises where numpy's gives inf)
+        raise NotComputable(f"not computable in float64 (sigma {sigma:g}: its square overflows)") from None
     noise = variance * env.B @ env.B.T
     action_noise = variance * np.trace(env.R)
     m, S = env.s0_mean.astype(float), env.s0_cov.astype(float)
@@ -46,9 +49,13 @@ def expected_return(env: LQR, K, sigma: float, horizon: int, gamma: float, offse
             r = -(np.trace(env.Q @ S) + m @ env.Q @ m) - (np.trace(env.R @ K @ S @ K.T) + a @ env.R @ a) - action_noise
             J += gamma**t * r
             m, S = F @ m + env.B @ k0, F @ S @ F.T + noise
+    return _finite(float(J), sigma, horizon)
+
+
+def _finite(J: float, sigma: float, horizon: int) -> float:
     if not np.isfinite(J):
         raise NotComputable(f"not computable in float64 (sigma {sigma:g}, horizon {horizon}: it overflows)")
-    return float(J)
+    return J
 
 
 def expected_return_grad_offset(env: LQR, K, offset, sigma: float, horizon: int, gamma: float) -> np.ndarray:
@@ -104,12 +111,22 @@ def best_linear_policy(env: LQR, sigma: float, horizon: int, gamma: float) -> tu
     """
     shape = (env.action_dim, env.state_dim)
 
-    def value(k: np.ndarray) -> float:
-        return expected_return(env, k, sigma, horizon, gamma)
+    def value(k: np.ndarray) -> float:  # (-inf where J overflows: the line search steps back from there)
+        try:
+            return expected_return(env, k, sigma, horizon, gamma)
+        except NotComputable:
+            return -np.inf
 
     def slope(k: np.ndarray) -> np.ndarray:
         return expected_return_grad(env, k, sigma, horizon, gamma).ravel()
 
+    expected_return(env, np.zeros(shape), sigma, horizon, gamma)  # NotComputable where even K = 0 overflows
+    with np.errstate(over="ignore", invalid="ignore"):
+        K, J = _bfgs(value, slope, shape)
+    return K, _finite(J, sigma, horizon)
+
+
+def _bfgs(value, slope, shape) -> tuple[np.ndarray, float]:
     k = np.zeros(shape[0] * shape[1])
     J, g = value(k), slope(k)
     inverse = np.eye(len(k))  # approximates the inverse of -Hessian(J), positive definite

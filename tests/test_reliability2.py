@@ -33,7 +33,9 @@ from gaps import Config, train
 import recorders.mcap_reader as mcap_reader
 from recorders.mcap_reader import RecordingError, read_recording
 from recorders.mcap_recorder import McapRecorder
+from recorders.output import OutputFile
 from replay.report import report
+from replay.run import open_run
 from replay.resume import ResumeError, resume
 from test_hardening import can_mount_tmpfs
 
@@ -365,7 +367,7 @@ def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path):
                               "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     try:
         deadline = time.monotonic() + 120
-        while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
+        while not (out / "lqr1d-gaps-seed0.mcap").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         second = gaps(*SWEEP, "--seeds", "2", "--workers", "1", "--iterations", "3000", "--out", str(out))
         assert second.returncode == 2 and "another gaps sweep is writing into" in one_line_error(second)
@@ -499,3 +501,239 @@ def test_the_sweep_states_small_sizes_in_units_that_show_them(tmp_path):
                            "--iterations", "3", "--out", str(tmp_path)], capture_output=True, text=True, env=ENV,
                           timeout=300)
     assert re.search(r"projected record size [0-9.]+ kB", done.stderr), done.stderr
+
+
+# -- 9, 10 and the Minor's disk projection: gaps train ---------------------------------------------
+
+def test_an_evaluation_too_large_to_be_useful_is_refused(tmp_path):
+    """gaps train --eval-episodes 1e12 was accepted (replay evaluate caps at 1e7): its memory grew
+    8 MB/s. Refused as replay evaluate refuses it, before anything is written."""
+    from gaps import ConfigError
+
+    with pytest.raises(ConfigError, match="eval_episodes must be <= 10000000"):
+        Config(eval_episodes=10**12).validate()
+    Config(eval_episodes=10**7).validate()
+    done = gaps("train", "--eval-episodes", 10**12, "--iterations", 2, "--out", tmp_path / "r")
+    assert done.returncode == 2 and "eval_episodes must be <= 10000000" in one_line_error(done)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sigma_whose_square_overflows_is_refused_and_an_overflowing_j_star_is_not_computable(tmp_path):
+    """--sigma 1e155 trained, then OverflowError in lqr_exact (J* of the Rerun view), exit 1 and a
+    record without /run/finished."""
+    from gaps.envs import make_env
+    from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
+
+    done = gaps("train", "--sigma", "1e155", "--iterations", 2, "--out", tmp_path / "r")
+    assert done.returncode == 2 and "sigma must be <= 1e+150" in one_line_error(done) and not list(tmp_path.iterdir())
+    env = make_env("lqr1d")
+    for sigma in (1e154, 1e200):  # (1e200: Python's float raised OverflowError; 1e154: numpy's inf)
+        with pytest.raises(NotComputable, match="not computable in float64"):
+            expected_return(env, [[0.0]], sigma, 10, 0.9)
+        with pytest.raises(NotComputable, match="not computable in float64"):
+            best_linear_policy(env, sigma, 10, 0.9)
+    assert np.isfinite(best_linear_policy(env, 1e150, 10, 0.9)[1])  # (its line search steps back from overflows)
+    # The largest sigma allowed, where J* overflows over 30000 steps (the Rerun view's J* line was the
+    # OverflowError): the run ends, diverged, with its record finished; no traceback.
+    done = gaps("train", "--sigma", "1e150", "--horizon", 30000, "--gamma", 1, "--iterations", 2, "--eval-episodes", 10,
+                "--out", tmp_path / "big")
+    assert done.returncode == 1 and "diverged" in done.stderr and "Traceback" not in done.stderr, done.stderr
+    with open_run(tmp_path / "big.mcap") as run:
+        assert run.complete and run.finished.reason == "diverged"
+
+
+def test_gaps_train_warns_when_the_run_would_not_fit_on_the_disk(tmp_path):
+    """(--iterations 4e9 wrote 20 MB/s with no word of where that ends.)"""
+    proc = subprocess.Popen([*GAPS, "train", "--iterations", "4000000000", "--no-rerun", "--out", str(tmp_path / "r")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        lines = []
+        for line in proc.stderr:
+            lines.append(line)
+            if "warning" in line or len(lines) > 200:
+                break
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=120)
+    assert re.search(r"would need about [0-9.e+]+ GB more and .* GB free", lines[-1]), lines
+
+
+# -- 11. stale temporaries ---------------------------------------------------------------------------
+
+def test_a_resume_killed_during_its_copy_leaves_a_temporary_that_the_next_writer_removes(tmp_path):
+    """`.r.mcap.<hex>.tmp` stayed after every kill -9 during resume's copy (7 of 7), and later
+    resumes never removed it. A live writer's temporary file is never touched."""
+    full = record(tmp_path / "full.mcap", iterations=300)
+    path = tmp_path / "r.mcap"
+    path.write_bytes(full.read_bytes()[:chunks(full)[251].chunk_start_offset])  # 250 iterations to copy
+    for _ in range(10):  # (the copy takes a moment: the kill lands inside it)
+        proc = subprocess.Popen([*GAPS, "resume", str(path), "--no-rerun", "--quiet"], env=ENV,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".r.mcap.*.tmp")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        proc.kill()
+        proc.wait()
+        if list(tmp_path.glob(".r.mcap.*.tmp")):
+            break
+        path.write_bytes(full.read_bytes()[:chunks(full)[251].chunk_start_offset])  # it finished: again
+    stale = list(tmp_path.glob(".r.mcap.*.tmp"))
+    assert stale, "the kill never landed inside the copy"
+    resume(path)
+    assert_identical(path, full)
+    assert not list(tmp_path.glob(".*.tmp"))
+    # A temporary file its writer still holds is left alone.
+    live = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom recorders.output import OutputFile\n"
+                             "out = OutputFile.create(sys.argv[1])\nout.write(b'mine')\nprint(out.temp_path, flush=True)\n"
+                             "time.sleep(120)", str(tmp_path / "x.mcap")], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        theirs = Path(live.stdout.readline().strip())
+        ours = OutputFile.create(tmp_path / "x.mcap")
+        ours.write(b"ours")
+        ours.close()  # (never published: removed)
+        assert sorted(tmp_path.glob(".*.tmp")) == [theirs] and theirs.read_bytes() == b"mine"
+    finally:
+        live.kill()
+        live.wait()
+
+
+# -- 14, 15: export and memory -----------------------------------------------------------------------
+
+def test_export_on_a_full_disk_leaves_nothing_and_the_retry_works(full, tmp_path):
+    """Exit 74 and one line, but a 0-byte file remained and the retry was refused with 'exists';
+    --csv EXISTING_DIR said 'use --force'."""
+    folder = tmp_path / "f"
+    folder.mkdir()
+    (folder / "run.mcap").write_bytes(full.read_bytes())
+    done, left = on_a_full_disk(folder, ["replay", "export", "{folder}/run.mcap", "--csv", "{folder}/table.csv"],
+                                free=0)
+    assert done.returncode == 74 and any(x in one_line_error(done) for x in FULL) and "nothing was written" in done.stderr
+    assert sorted(p.name for p in left.iterdir()) == ["run.mcap"]
+    again = gaps("replay", "export", left / "run.mcap", "--csv", left / "table.csv")
+    assert again.returncode == 0 and len((left / "table.csv").read_text().splitlines()) == 41
+    (left / "a-folder").mkdir()
+    done = gaps("replay", "export", left / "run.mcap", "--csv", left / "a-folder")
+    assert done.returncode == 2 and "is a directory; give a file name" in one_line_error(done)
+
+
+def address_space(limit: int):
+    return lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+
+def test_whatif_that_would_not_fit_is_refused_saying_how_much_it_needs(full):
+    """--grid 1000000 (accepted) crossed 4 GB in 8 s (about 13 GB projected). Here under a 3 GB
+    address-space limit: refused at once, naming the need; a grid that fits still runs."""
+    done = gaps("replay", "whatif", full, "--search", 0, "--grid", 1_000_000, preexec_fn=address_space(3 << 30))
+    line = one_line_error(done)
+    assert done.returncode == 2 and re.search(r"would need about 1[0-9.]* GB of memory and [0-9.]+ GB fit here", line)
+    assert "RLIMIT_AS" in line and "at most about" in line
+    assert gaps("replay", "whatif", full, "--search", 0, "--grid", 2000, preexec_fn=address_space(3 << 30)).returncode == 0
+
+
+def test_calibrate_memory_is_bounded_and_chunking_changes_nothing(full, monkeypatch):
+    """--draws 100000 (accepted) crossed 4 GB in 7 s: every draw of a search was evaluated at once.
+    Under a 1.25 GB address-space limit 20000 draws (1.5 GB at once) now run; and the null counts
+    are the same whether the draws go 1 or all at a time."""
+    import replay.calibrate as calibrate
+    from replay.run import open_run
+
+    done = gaps("replay", "calibrate", full, "--draws", 20000, preexec_fn=address_space(1250 << 20))
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    with open_run(full) as run:
+        counts = {}
+        for chunk_elements in (1, 10**12):
+            monkeypatch.setattr(calibrate, "CHUNK_ELEMENTS", chunk_elements)
+            for null in calibrate.NULLS:
+                for test in ("angles", "inner-product"):
+                    c = calibrate.calibrate(run, null, 300, seed=3, split_test=test)
+                    counts.setdefault((null, test), []).append([s.null_valid for s in c.searches])
+    for key, (one, whole) in counts.items():
+        for a, b in zip(one, whole):
+            np.testing.assert_array_equal(a, b, err_msg=str(key))
+
+
+# -- 16. Ray: an address that does not answer, and nothing left behind ------------------------------
+
+def test_a_ray_address_that_accepts_but_never_answers_is_refused_within_5_s(tmp_path):
+    """A local listener (127.0.0.1) that accepts connections and never replies: Ray took 21 s to
+    refuse it. The sweep asks for the gRPC handshake a Ray head answers at once."""
+    import socket
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(16)
+    accepted = []
+    stop = [False]
+
+    def accept() -> None:
+        listener.settimeout(0.2)
+        while not stop[0]:
+            try:
+                accepted.append(listener.accept()[0])
+            except OSError:
+                pass
+
+    import threading
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    try:
+        address = f"127.0.0.1:{listener.getsockname()[1]}"
+        t0 = time.monotonic()
+        done = gaps(*SWEEP, "--seeds", 1, "--iterations", 2, "--executor", "ray", "--ray-address", address,
+                    "--out", tmp_path / "o", timeout=120)
+        took = time.monotonic() - t0
+        assert done.returncode == 2 and "it does not answer (nothing within 5 s)" in one_line_error(done)
+        assert accepted, "the check did connect"
+        print(f"refused in {took:.1f} s (the process, with its start-up)")
+    finally:
+        stop[0] = True
+        thread.join()
+        for c in accepted:
+            c.close()
+        listener.close()
+    assert not (tmp_path / "o").exists()
+
+
+def ray_processes_of(pid: int) -> set[int]:
+    from replay.reaper import process_table
+
+    table, tree = process_table(), {pid}
+    grew = True
+    while grew:
+        grew = False
+        for p, (parent, _) in table.items():
+            if parent in tree and p not in tree:
+                tree.add(p)
+                grew = True
+    return tree - {pid}
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+def test_no_ray_process_outlives_a_killed_sweep(tmp_path):
+    """ray::DashboardAgent and ray::RuntimeEnvAgent outlived a kill -9 of the sweep by 35-80 s. A
+    local Ray instance on 127.0.0.1 (RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0); all of its processes
+    must be gone within 15 s of the kill."""
+    out = tmp_path / "o"
+    sweep = subprocess.Popen([*GAPS, *SWEEP, "--algo", "gpomdp", "--seeds", "1", "--workers", "1", "--iterations",
+                              "200000", "--executor", "ray", "--out", str(out)], env=ENV,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    tree: set[int] = set()
+    try:
+        deadline = time.monotonic() + 180
+        while not (out / "lqr1d-gpomdp-seed0.mcap").exists() and time.monotonic() < deadline and sweep.poll() is None:
+            time.sleep(0.1)
+        tree = ray_processes_of(sweep.pid)
+        assert len(tree) >= 4, tree  # gcs_server, raylet, its agents, the task's worker, the reaper ...
+        sweep.kill()
+        sweep.wait()
+        deadline = time.monotonic() + 15
+        while pids_alive(tree) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not pids_alive(tree), [open(f"/proc/{p}/cmdline").read()[:80] for p in pids_alive(tree)]
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.wait()
+        for p in pids_alive(tree):
+            os.kill(p, signal.SIGKILL)
