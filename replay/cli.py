@@ -117,6 +117,9 @@ def _add_sweep_parser(sub) -> None:
         "records, continues incomplete ones exactly (gaps resume) and refuses records made with other settings. "
         "Every gaps train setting applies to every run; settings left unset come from each environment's preset. "
         "Then: gaps report DIR.",
+        epilog="exit status: 0 every run done; 1 a run failed; 2 refused (a bad flag, another sweep writing into DIR, "
+        "records made with other settings: nothing started); 74 the disk filled up (the sweep stopped, sweep.json "
+        "says where every run stands: make room and run it again); 130 interrupted (run it again to continue).",
     )
     p.add_argument("--env", required=True, metavar="ENVS", help="comma-separated environments, e.g. lqr1d,minigolf")
     p.add_argument("--algo", default="gaps,gpomdp", metavar="ALGOS", help="comma-separated: gaps, gpomdp "
@@ -266,7 +269,7 @@ def _add_replay_parser(sub) -> None:
                        "the final policy for the last epoch)")
 
     p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
-                "whether the file was cut short")
+                "whether the file was cut short or is damaged (then exit 1: a complete file's CRCs are checked)")
     p.add_argument("run", metavar="RUN.mcap")
     p = command("searches", "one line per recorded split search: index (the N of whatif --search N), iteration, epoch, "
                 "region, axis, candidates, tested, valid, chosen threshold, its Rayleigh p, the smallest p")
