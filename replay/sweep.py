@@ -958,6 +958,8 @@ def _lock_folder(out: Path) -> int:
         os.close(fd)
         raise SweepError(f"another gaps sweep is writing into {out} (it holds the folder); refusing to run a second "
                          "one there at once: wait for it, or use another --out") from None
+    except OSError:  # (a file system without locks, e.g. some network ones: the sweep runs unlocked)
+        pass
     return fd
 
 
