@@ -174,12 +174,17 @@ def test_a_flipped_bit_anywhere_is_refused_unless_it_is_in_the_cut_end(full, tmp
     assert refused > 200 and accepted > 0
 
 
-def test_a_record_cut_at_any_byte_of_its_last_chunks_still_resumes_exactly(full, tmp_path):
-    """The strict reading must not take a cut for damage: cuts at every 97th byte of the last
-    two chunks and their message indexes resume to the uninterrupted record."""
+def test_a_record_cut_anywhere_in_its_last_chunk_still_resumes_exactly(full, tmp_path):
+    """The strict reading must not take a cut for damage: cuts inside the last chunk's head (where
+    its length is checked against what is there), its data, its message index and the run's end
+    resume to the uninterrupted record."""
     ends = chunks(full)
-    start, stop = ends[-3].chunk_start_offset, ends[-1].chunk_start_offset + 200
-    for i, at in enumerate(range(start, stop, 97)):
+    last, end = ends[-2], ends[-1]  # iteration 39's chunk, and the run's end
+    head = [1, 5, 9, 17, 25, 33, 37, 40, 41, 45, 49, 60]
+    offsets = [last.chunk_start_offset + d for d in head + [last.chunk_length // 2, last.chunk_length - 1]]
+    offsets += [last.chunk_start_offset + last.chunk_length + d for d in (0, 1, 9, 15, last.message_index_length - 1)]
+    offsets += [end.chunk_start_offset + d for d in (0, 3, 41, end.chunk_length - 1)]
+    for i, at in enumerate(offsets):
         path = tmp_path / f"cut{i}.mcap"
         path.write_bytes(full.read_bytes()[:at])
         resume(path)
@@ -533,13 +538,19 @@ def test_a_sigma_whose_square_overflows_is_refused_and_an_overflowing_j_star_is_
         with pytest.raises(NotComputable, match="not computable in float64"):
             best_linear_policy(env, sigma, 10, 0.9)
     assert np.isfinite(best_linear_policy(env, 1e150, 10, 0.9)[1])  # (its line search steps back from overflows)
-    # The largest sigma allowed, where J* overflows over 30000 steps (the Rerun view's J* line was the
-    # OverflowError): the run ends, diverged, with its record finished; no traceback.
-    done = gaps("train", "--sigma", "1e150", "--horizon", 30000, "--gamma", 1, "--iterations", 2, "--eval-episodes", 10,
-                "--out", tmp_path / "big")
-    assert done.returncode == 1 and "diverged" in done.stderr and "Traceback" not in done.stderr, done.stderr
+    # The Rerun view's J* line (where the OverflowError was): no line where J* is not computable.
+    from dataclasses import replace
+
+    from recorders.rerun_recorder import _j_star
+
+    resolved = Config().resolved()
+    assert _j_star(replace(resolved, sigma=1e155)) is None and _j_star(replace(resolved, sigma=1e154)) is None
+    # The largest sigma allowed trains to a finished record, with its view, and says J*.
+    done = gaps("train", "--sigma", "1e150", "--iterations", 2, "--eval-episodes", 10, "--out", tmp_path / "big")
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert re.search(r"J of the best linear policy, exact: -1\.92\d*e\+301", done.stdout), done.stdout
     with open_run(tmp_path / "big.mcap") as run:
-        assert run.complete and run.finished.reason == "diverged"
+        assert run.complete and run.finished.reason == "iterations"
 
 
 def test_gaps_train_warns_when_the_run_would_not_fit_on_the_disk(tmp_path):
