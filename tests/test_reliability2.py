@@ -526,11 +526,11 @@ def test_an_evaluation_too_large_to_be_useful_is_refused(tmp_path):
 def test_a_sigma_whose_square_overflows_is_refused_and_an_overflowing_j_star_is_not_computable(tmp_path):
     """--sigma 1e155 trained, then OverflowError in lqr_exact (J* of the Rerun view), exit 1 and a
     record without /run/finished."""
+    done = gaps("train", "--sigma", "1e155", "--iterations", 2, "--out", tmp_path / "r")
+    assert done.returncode == 2 and "sigma must be <= 1e+150" in one_line_error(done) and not list(tmp_path.iterdir())
     from gaps.envs import make_env
     from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
 
-    done = gaps("train", "--sigma", "1e155", "--iterations", 2, "--out", tmp_path / "r")
-    assert done.returncode == 2 and "sigma must be <= 1e+150" in one_line_error(done) and not list(tmp_path.iterdir())
     env = make_env("lqr1d")
     for sigma in (1e154, 1e200):  # (1e200: Python's float raised OverflowError; 1e154: numpy's inf)
         with pytest.raises(NotComputable, match="not computable in float64"):
