@@ -706,14 +706,19 @@ def test_a_ray_address_that_accepts_but_never_answers_is_refused_within_5_s(tmp_
     assert not (tmp_path / "o").exists()
 
 
-def ray_processes_of(pid: int) -> set[int]:
-    from replay.reaper import process_table
-
-    table, tree = process_table(), {pid}
-    grew = True
+def descendants(pid: int) -> set[int]:
+    """Every process under `pid` (read from /proc here, independently of replay.reaper)."""
+    parents = {}
+    for name in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                parents[int(name)] = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError):
+            continue
+    tree, grew = {pid}, True
     while grew:
         grew = False
-        for p, (parent, _) in table.items():
+        for p, parent in parents.items():
             if parent in tree and p not in tree:
                 tree.add(p)
                 grew = True
@@ -734,7 +739,7 @@ def test_no_ray_process_outlives_a_killed_sweep(tmp_path):
         deadline = time.monotonic() + 180
         while not (out / "lqr1d-gpomdp-seed0.mcap").exists() and time.monotonic() < deadline and sweep.poll() is None:
             time.sleep(0.1)
-        tree = ray_processes_of(sweep.pid)
+        tree = descendants(sweep.pid)
         assert len(tree) >= 4, tree  # gcs_server, raylet, its agents, the task's worker, the reaper ...
         sweep.kill()
         sweep.wait()
