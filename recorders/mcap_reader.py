@@ -205,6 +205,11 @@ def _name(opcode: int) -> str:
 
 
 def _parse(opcode: int, body: bytes, where: str):
+    if opcode == Opcode.MESSAGE_INDEX:  # (one per channel and chunk: parsed at once, not entry by entry)
+        if len(body) < 6 or (len(body) - 6) % 16 or struct.unpack_from("<I", body, 2)[0] != len(body) - 6:
+            raise DamagedRecord(f"{where}: its contents do not fit its length")
+        entries = struct.unpack_from(f"<{(len(body) - 6) // 8}Q", body, 6)
+        return MessageIndex(struct.unpack_from("<H", body)[0], list(zip(entries[::2], entries[1::2])))
     stream = _ExactStream(io.BytesIO(body))
     try:
         kind = _RECORD_TYPES[opcode]
