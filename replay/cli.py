@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
 import time
@@ -22,7 +23,7 @@ import numpy as np
 from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
-from gaps.lqr_exact import best_linear_policy, expected_return
+from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorder, RecordingExists,
@@ -38,8 +39,9 @@ from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .rounding import ULP_BOUND
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
-from .report import ReportError, report
-from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_out, parse_seeds, plan, sweep
+from .report import ReportError, report, shown
+from .sweep import (EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, SweepWriteError, parse_list, parse_out, parse_seeds,
+                    plan, sweep)
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -115,6 +117,9 @@ def _add_sweep_parser(sub) -> None:
         "records, continues incomplete ones exactly (gaps resume) and refuses records made with other settings. "
         "Every gaps train setting applies to every run; settings left unset come from each environment's preset. "
         "Then: gaps report DIR.",
+        epilog="exit status: 0 every run done; 1 a run failed; 2 refused (a bad flag, another sweep writing into DIR, "
+        "records made with other settings: nothing started); 74 the disk filled up (the sweep stopped, sweep.json "
+        "says where every run stands: make room and run it again); 130 interrupted (run it again to continue).",
     )
     p.add_argument("--env", required=True, metavar="ENVS", help="comma-separated environments, e.g. lqr1d,minigolf")
     p.add_argument("--algo", default="gaps,gpomdp", metavar="ALGOS", help="comma-separated: gaps, gpomdp "
@@ -264,7 +269,7 @@ def _add_replay_parser(sub) -> None:
                        "the final policy for the last epoch)")
 
     p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
-                "whether the file was cut short")
+                "whether the file was cut short or is damaged (then exit 1: a complete file's CRCs are checked)")
     p.add_argument("run", metavar="RUN.mcap")
     p = command("searches", "one line per recorded split search: index (the N of whatif --search N), iteration, epoch, "
                 "region, axis, candidates, tested, valid, chosen threshold, its Rayleigh p, the smallest p")
@@ -501,6 +506,37 @@ class ProgressPrinter:
         pass
 
 
+class DiskProjection:
+    """Once the record holds its first 10 iterations, warn (once) if, at that rate, the whole run
+    would not fit in the free space of the record's folder: a full disk stops the run cleanly
+    (exit 74) and gaps resume continues it, but a researcher would rather know at the start."""
+
+    AFTER = 10
+
+    def __init__(self, recorder: McapRecorder, total: int, command: str) -> None:
+        self.recorder, self.total, self.command, self.said = recorder, total, command, False
+
+    def record(self, event) -> None:
+        if self.said or not isinstance(event, IterationDone) or event.iteration + 1 < self.AFTER:
+            return
+        self.said = True
+        done = self.recorder.iterations_written
+        if not done or self.total <= done:
+            return
+        need = self.recorder.output.position / done * (self.total - done)
+        try:
+            free = shutil.disk_usage(self.recorder.path.parent).free
+        except OSError:
+            return
+        if need > free:
+            print(f"{self.command}: warning: at the rate of its first {done} iterations the record would need about "
+                  f"{need / 1e9:.3g} GB more and {self.recorder.path.parent} has {free / 1e9:.3g} GB free; a full disk "
+                  "stops the run cleanly (exit 74) and gaps resume continues it", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
+
+
 EXPANSION_STOPS = {
     "no valid split": "stopped: an attempt found no valid split (Algorithm 1, line 10)",
     "max splits": "stopped: --max-splits reached",
@@ -523,15 +559,22 @@ def _summary(result, elapsed: float) -> str:
     if c.env.startswith("lqr"):
         env = make_env(c.env)
         if c.algo == "gpomdp":
-            exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
-            lines.append(f"  J of the final policy, exact: {exact:.5g}")
-        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  J of the best linear policy, exact: {best:.5g}")
+            lines.append(f"  J of the final policy, exact: "
+                         f"{_exact(lambda: expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma))}")
+        lines.append(f"  J of the best linear policy, exact: "
+                     f"{_exact(lambda: best_linear_policy(env, c.sigma, c.horizon, c.gamma)[1])}")
     lines.append(f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}")
     if c.algo == "gaps":
         at = f" at iterations {result.split_iterations}" if result.split_iterations else ""
         lines.append(f"  expansions: {result.n_splits}{at}; expansion {EXPANSION_STOPS[result.expansion_stopped]}")
     return "\n".join(lines)
+
+
+def _exact(value) -> str:
+    try:
+        return f"{value():.5g}"
+    except NotComputable as e:
+        return str(e)
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -601,7 +644,7 @@ def _sweep(args: argparse.Namespace) -> int:
                        options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
     except SweepError as e:
         print(f"gaps sweep: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     counts = {s: sum(r.status == s for r in result.runs) for s in ("done", "failed", "interrupted", "pending")}
     print(f"gaps sweep: {counts['done']} of {len(result.runs)} runs done"
           + "".join(f", {n} {s}" for s, n in counts.items() if n and s != "done")
@@ -616,18 +659,24 @@ def _report(args: argparse.Namespace) -> int:
     try:
         result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
     except ReportError as e:
-        print(f"gaps report: error: {e}", file=sys.stderr)
+        print(f"gaps report: error: {shown(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. a file where the figures folder goes, a read-only folder, a full disk
-        print(f"gaps report: error: cannot write {e.filename or args.dir}: {e.strerror or e}", file=sys.stderr)
+        print(f"gaps report: error: cannot write {shown(e.filename or args.dir)}: {shown(e.strerror or e)}; "
+              "the report's files are as they were", file=sys.stderr)
         return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
-        print(f"gaps report: left out {path}: {why}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
     for path, kept in result.duplicates:
-        print(f"gaps report: left out {path}: the same run (settings and seed) as {kept}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}", file=sys.stderr)
+    cut = sum(row["cut_runs"] for row in result.rows)
+    if cut:
+        print(f"gaps report: {cut} runs cut short or interrupted are left out of the rows' numbers (listed in the "
+              "report; continue them with gaps resume or the same gaps sweep)", file=sys.stderr)
     folder = Path(args.dir)
-    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {folder / 'report.md'}, "
-          f"{folder / 'report.csv'}, {folder / 'report.json'}, {len(result.figures)} figures in {folder / 'figures'}")
+    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {shown(folder / 'report.md')}, "
+          f"{shown(folder / 'report.csv')}, {shown(folder / 'report.json')}, {len(result.figures)} figures in "
+          f"{shown(folder / 'figures')}")
     return 0
 
 
@@ -645,7 +694,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                        options=options, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
     except SweepError as e:
         print(f"gaps reproduce: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     if result.interrupted:
         print(f"gaps reproduce: interrupted; run the same command again to continue ({out / SWEEP_FILE})",
               file=sys.stderr)
@@ -763,9 +812,10 @@ def _run_training(command: str, config: Config, sinks: list, printer: ProgressPr
     mcap = next((s for s in sinks if isinstance(s, McapRecorder)), None)
     stop = StopRequest()
     result, interrupted, diverged, write_error = None, False, None, None
+    watch = [DiskProjection(mcap, config.resolved().iterations, command)] if mcap is not None else []
     with stop:
         try:
-            result = train(config, stop.guard(Tee(*sinks, printer, stop)), start=start)
+            result = train(config, stop.guard(Tee(*sinks, *watch, printer, stop)), start=start)
         except TrainingDiverged as e:
             diverged = str(e)
         except RecordingWriteError as e:

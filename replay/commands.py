@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import io
 import json
 import math
 import sys
@@ -10,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from recorders.mcap_reader import MAGIC, RecordingError
+from recorders.mcap_reader import MAGIC, RecordingError, check_integrity
+from recorders.output import OutputFile
 from recorders.platform_info import as_json as platform_json
 from recorders.platform_info import compare as compare_platforms
 from recorders.platform_info import describe as describe_platform
@@ -85,17 +87,22 @@ def _print_json(obj) -> None:
 
 
 def cmd_info(args) -> int:
-    with open_run(args.run) as run:
-        d = info_dict(run)
+    try:
+        with open_run(args.run) as run:
+            d = info_dict(run)
+    except RecordingError as e:  # (e.g. a chunk info needs is damaged: named as the whole file's first damage)
+        damage = check_integrity(args.run)
+        raise RecordingError(f"{args.run}: damaged: {damage}") if damage else e
+    d["damage"] = check_integrity(args.run) if d["complete"] else ""  # (a cut file was read whole: checked)
     if args.json:
         _print_json(d)
-        return 0
+        return 1 if d["damage"] else 0
     print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
     print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
           f"expansions at iterations: {d['expansions_at']}")
     print(f"  final J: {d['final_J']}   parameters: {d['parameters']}   split searches: {d['searches']} "
           f"(list them: gaps replay searches {d['path']})")
-    state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
+    state = f"DAMAGED: {d['damage']}" if d["damage"] else ("complete" if d["complete"] else f"CUT SHORT: {d['problem']}")
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
     if run.platform:
         print(f"  platform: {platform_summary(run.platform)}")
@@ -107,7 +114,7 @@ def cmd_info(args) -> int:
         print("  platform: not named (a record made before records named their platform)")
     for start, p in (run.platforms if len(run.platforms) > 1 else []):
         print(f"  from iteration {start}: {platform_summary(p) if p else 'platform not named'}")
-    return 0
+    return 1 if d["damage"] else 0
 
 
 def _resolve(run, args) -> int:
@@ -131,6 +138,9 @@ def cmd_policy(args) -> int:
 
 
 def cmd_recheck(args) -> int:
+    damage = check_integrity(args.run)
+    if damage:  # (what is damaged cannot be re-checked as recorded)
+        raise RecordingError(f"{args.run}: damaged: {damage}")
     with open_run(args.run) as run:
         report = recheck(run)
     exact = getattr(args, "exact", False)
@@ -360,14 +370,22 @@ def refuse_a_record(target: Path, what: str) -> None:
 def cmd_export(args) -> int:
     target = Path(args.csv or args.parquet)
     refuse_a_record(target, "a table")
-    if target.exists() and not args.force:
-        raise FileExistsError(f"{target} exists; refusing to overwrite it (use --force)")
-    with open_run(args.run) as run:
-        table = run.scalars()
-    if args.csv:
-        table.to_csv(target, index=False)
-    else:
-        table.to_parquet(target, index=False)
+    output = OutputFile.create(target, force=args.force)  # (refuses a folder, an existing file without --force)
+    try:
+        with open_run(args.run) as run:
+            table = run.scalars()
+        data = io.BytesIO()
+        if args.csv:
+            data.write(table.to_csv(index=False).encode())
+        else:
+            table.to_parquet(data, index=False)
+        try:  # written beside the target and renamed into place: a full disk leaves nothing behind
+            output.write(data.getbuffer())
+            output.publish()
+        except OSError as e:
+            raise OSError(e.errno, f"{e.strerror or e}; nothing was written", str(target)) from None
+    finally:
+        output.close()
     if not args.json:
         print(f"wrote {target}: {len(table)} iterations x {len(table.columns)} columns")
     else:
