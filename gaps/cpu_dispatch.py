@@ -49,13 +49,18 @@ def _numpy_loaded() -> bool:
 
 
 def pin() -> dict[str, str]:
-    """Set the pinned environment (where the user has not set a variable) if numpy is not yet
-    loaded. Returns what was done: {"applied": "yes"|"partly"|"no", "reason": ...}. Idempotent."""
+    """Set the pinned environment (where the user has not set a variable; an empty one counts as
+    unset, as numpy and OpenBLAS read it) if numpy is not yet loaded. Returns what was done:
+    {"applied": "yes"|"partly"|"no", "reason": ..., and "ignored": ... when GAPS_CPU_DISPATCH
+    has a value other than "native"}. Idempotent."""
     if _outcome:
         return dict(_outcome)
+    choice = os.environ.get(OPT_OUT, "").strip()
+    if choice and choice.lower() != "native":
+        _outcome["ignored"] = f"{OPT_OUT}={choice!r} (only 'native' turns the pin off)"
     if platform.machine() not in X86_64:
         _outcome.update(applied="no", reason=f"{platform.machine()}: the pin is for x86-64 only")
-    elif os.environ.get(OPT_OUT, "").strip().lower() == "native":
+    elif choice.lower() == "native":
         _outcome.update(applied="no", reason=f"{OPT_OUT}=native")
     elif _numpy_loaded():
         same = all(os.environ.get(k) == v for k, v in PINNED_ENVIRONMENT.items())
@@ -68,8 +73,10 @@ def pin() -> dict[str, str]:
             if name == "NPY_DISABLE_CPU_FEATURES" and os.environ.get("NPY_ENABLE_CPU_FEATURES"):
                 kept.append("NPY_ENABLE_CPU_FEATURES")  # numpy refuses both at once
                 continue
-            current = os.environ.setdefault(name, value)
-            if current != value:
+            current = os.environ.get(name, "")
+            if not current:
+                os.environ[name] = value
+            elif current != value:
                 kept.append(name)
         _outcome.update(applied="partly" if kept else "yes",
                         reason=f"kept the user's {', '.join(kept)}" if kept else "set before numpy was imported")

@@ -12,6 +12,7 @@ measured); `compare()` says so in a sentence for `diff`, `recheck` and `resume`.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import sys
@@ -86,6 +87,7 @@ def _openblas_info(path: str) -> dict[str, str]:
     return out
 
 
+@functools.cache  # a fact about the installation; importlib.metadata scans sys.path (~5 ms a name)
 def _version(name: str) -> str:
     try:
         return importlib_metadata.version(name)
@@ -151,30 +153,45 @@ def numerics(desc: dict[str, str]) -> str:
 
 
 def as_json(desc: dict[str, str] | None) -> dict | None:
-    """The flat map as nested JSON ({"cpu": {"vendor": ...}, ...}); lists stay strings."""
-    if desc is None:
+    """The flat map as nested JSON ({"cpu": {"vendor": ...}, ...}); lists stay strings. A key
+    that collides with another's group (a hand-edited record: "cpu" beside "cpu.model") stays
+    flat under its full name: nothing is dropped, nothing raises."""
+    if not isinstance(desc, dict):
         return None
     out: dict = {}
-    for key, value in sorted(desc.items()):
-        head, _, rest = key.partition(".")
-        if not rest:
-            out[head] = value
-            continue
-        node = out.setdefault(head, {})
-        if isinstance(node, dict):
-            for part in rest.split(".")[:-1]:
-                node = node.setdefault(part, {})
-            node[rest.split(".")[-1]] = value
+    for key, value in sorted(desc.items(), key=lambda kv: str(kv[0])):
+        parts = str(key).split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                break
+        if isinstance(node, dict) and not isinstance(node.get(parts[-1]), dict):
+            node[parts[-1]] = value
+        else:
+            out[str(key)] = value
     return out
+
+
+SHOWN = 160  # characters of a recorded platform field shown in a sentence (a record is data, not trusted to be short)
+
+
+def shown(value) -> str:
+    """A recorded value for a sentence: cut to SHOWN characters, saying how long it was."""
+    text = str(value)
+    return text if len(text) <= SHOWN else f"{text[:SHOWN]}... ({len(text)} characters)"
 
 
 def summary(desc: dict[str, str]) -> str:
     """One line for people: CPU, SIMD in use, BLAS kernel, OS."""
-    cpu = desc.get("cpu.model") or desc.get("machine", "?")
-    simd = desc.get("numpy.simd_in_use") or "baseline only"
-    pinned = "pinned" if desc.get("pin.applied") == "yes" else f"not pinned ({desc.get('pin.reason', 'unknown')})"
-    return (f"{cpu} ({desc.get('cpu.vendor', '?')}); numpy SIMD {simd}; OpenBLAS {desc.get('blas.numpy.core', '?')} "
-            f"x{desc.get('blas.numpy.threads', '?')}; {pinned}; {desc.get('os', '?')}")
+    def get(key: str, default: str = "?") -> str:
+        return shown(desc.get(key) or default)
+
+    cpu = get("cpu.model", desc.get("machine") or "?")
+    simd = get("numpy.simd_in_use", "baseline only")
+    pinned = "pinned" if desc.get("pin.applied") == "yes" else f"not pinned ({get('pin.reason', 'unknown')})"
+    return (f"{cpu} ({get('cpu.vendor')}); numpy SIMD {simd}; OpenBLAS {get('blas.numpy.core')} "
+            f"x{get('blas.numpy.threads')}; {pinned}; {get('os')}")
 
 
 @dataclass(frozen=True)
@@ -184,18 +201,25 @@ class PlatformComparison:
     sentence: str
 
 
-def compare(recorded: dict[str, str] | None, current: dict[str, str], what: str = "the record") -> PlatformComparison:
-    """What it means for exactness that `recorded` (a record's platform) is not `current`."""
-    if not recorded or "numerics" not in recorded:
-        return PlatformComparison(None, None, f"{what} names no platform (made before records named theirs): "
+def compare(recorded: dict[str, str] | None, current: dict[str, str] | None,
+            what: str = "the record") -> PlatformComparison:
+    """What it means for exactness that `recorded` (a record's platform) is not `current` (this
+    process's, or another record's: either may be damaged or lack its `numerics`)."""
+    if not isinstance(recorded, dict) or "numerics" not in recorded:
+        why = "made before records named theirs" if not recorded else "its platform record lacks the numerics line"
+        return PlatformComparison(None, None, f"{what} names no platform ({why}): "
                                   "computed values may differ from it in the last bits; decisions are compared exactly")
+    if not isinstance(current, dict) or "numerics" not in current:
+        return PlatformComparison(None, None, f"{what} was made on {summary(recorded)}; the other side names no "
+                                  "numerical paths: computed values may differ in the last bits, decisions are "
+                                  "compared exactly")
     same_numerics = recorded["numerics"] == current["numerics"]
     same_cpu = (recorded.get("cpu.model"), recorded.get("cpu.vendor")) == (current.get("cpu.model"), current.get("cpu.vendor"))
     if same_numerics and same_cpu:
         return PlatformComparison(True, True, f"{what} was made on this platform ({summary(recorded)})")
     if same_numerics:
-        return PlatformComparison(True, False, f"{what} was made on another CPU ({recorded.get('cpu.model', '?')}) "
+        return PlatformComparison(True, False, f"{what} was made on another CPU ({shown(recorded.get('cpu.model', '?'))}) "
                                   "with the same numerical paths: the same bits are expected")
-    return PlatformComparison(False, same_cpu, f"{what} was made with other numerical paths ({recorded['numerics']}; "
-                              f"here: {current['numerics']}): computed values may differ in the last bits, "
+    return PlatformComparison(False, same_cpu, f"{what} was made with other numerical paths ({shown(recorded['numerics'])}; "
+                              f"here: {shown(current['numerics'])}): computed values may differ in the last bits, "
                               "decisions should agree")

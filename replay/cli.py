@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaps import cpu_dispatch
 from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
@@ -209,7 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
         "resume", help="continue a run from its record (cut by a crash, Ctrl-C or a full disk), exactly",
         description="Continue the run recorded in RUN.mcap from the end of its last complete iteration, with the "
         "record's settings. The continued record is identical (every message but the wall clock) to the record of "
-        "the same run never interrupted; it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
+        "the same run never interrupted (on a machine with the same numerical paths: docs/reproducibility.md); "
+        "it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
         "held) unless --out is given. See docs/resume.md.",
     )
     resume.epilog = EXIT_CODES
@@ -881,6 +883,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 2
         name = f"gaps {args.command}"
+        if cpu_dispatch.outcome().get("ignored"):  # a misspelt opt-out must not pass unseen
+            print(f"{name}: warning: ignored {cpu_dispatch.outcome()['ignored']} (docs/reproducibility.md)",
+                  file=sys.stderr)
         np.seterr(all="ignore")  # non-finite values are detected and reported by train()
         code = COMMANDS[args.command](args)
         sys.stdout.flush()  # here, so that a closed pipe is seen (and handled) now rather than at exit

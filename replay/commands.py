@@ -16,6 +16,7 @@ from recorders.output import OutputFile
 from recorders.platform_info import as_json as platform_json
 from recorders.platform_info import compare as compare_platforms
 from recorders.platform_info import describe as describe_platform
+from recorders.platform_info import shown as shown_platform_value
 from recorders.platform_info import summary as platform_summary
 from recorders.rerun_view import to_rerun
 
@@ -106,7 +107,7 @@ def cmd_info(args) -> int:
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
     if run.platform:
         print(f"  platform: {platform_summary(run.platform)}")
-        print(f"  numerics: {run.platform.get('numerics', '?')}")
+        print(f"  numerics: {shown_platform_value(run.platform.get('numerics', '?'))}")
         here = compare_platforms(run.platform, describe_platform(), "it")
         if here.same_numerics is False:
             print(f"  here: {here.sentence}")
@@ -154,7 +155,7 @@ def cmd_recheck(args) -> int:
     elif report.ok:
         verdict = "every recorded decision reproduces exactly; values equal up to rounding"
     else:
-        n = len(rounding.decisions)
+        n = rounding.n_decisions
         verdict = f"{_count(n, 'decision')} differ{'s' if n == 1 else ''}" if n else "values differ beyond rounding"
     if report.unverifiable and (report.ok or report.exact):
         verdict += (f"; {_count(len(report.unverifiable), 'attempt')} recorded without samples could not be "
@@ -394,8 +395,11 @@ def cmd_export(args) -> int:
 
 
 def cmd_diff(args) -> int:
-    result = diff(args.a, args.b)
     tolerance = getattr(args, "tolerance", None)
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"--tolerance must be a finite number of ulps, 0 or more (the documented bound: "
+                         f"{ULP_BOUND:.0f}); got {tolerance}")
+    result = diff(args.a, args.b)
     ok = result.identical if tolerance is None else result.within(tolerance)
     if args.json:
         _print_json({**result.as_dict(), "ok": ok, "tolerance_ulps": tolerance})

@@ -27,7 +27,7 @@ from recorders.platform_info import compare as compare_platforms
 from recorders.schema import (CLASSES, FORMAT_VERSION, NS_PER_ITERATION, TOPICS, WALL_CLOCK_TOPIC, FormatError,
                               decode_array)
 
-from .rounding import ULP_BOUND, Discrepancy, RoundingSummary, compare_values
+from .rounding import ULP_BOUND, Discrepancy, RoundingSummary, compare_values, ulps_text
 
 
 @dataclass
@@ -156,13 +156,15 @@ def _compare_streams(left, right) -> tuple[Discrepancy | None, RoundingSummary]:
     """The first difference of two message streams, and every difference told apart."""
     first: Discrepancy | None = None
     summary = RoundingSummary()
-    counts = {"decision": 0, "value": 0}
 
     def note(d: Discrepancy) -> None:
         nonlocal first
         first = first or d
         bucket = summary.decisions if d.kind == "decision" else summary.values
-        counts[d.kind] += 1
+        if d.kind == "decision":
+            summary.decision_count += 1
+        else:
+            summary.value_count += 1
         if len(bucket) < MAX_LISTED:
             bucket.append(d)
         elif d.kind == "value" and d.ulps > summary.max_ulps:
@@ -229,5 +231,5 @@ def _describe(d: Discrepancy) -> str:
         return d.detail
     size = ""
     if d.kind == "value" and math.isfinite(d.ulps):
-        size = f" (|Δ| {d.abs_difference:.3g}, {d.ulps:.3g} ulps)"
+        size = f" (|Δ| {d.abs_difference:.3g}, {ulps_text(d.ulps)})"
     return f"{d.path}: {d.detail}{size}"

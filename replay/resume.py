@@ -338,7 +338,7 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
             "source_versions": metadata.get("gaps.versions", {}), "source_platform": metadata.get("gaps.platform", {}),
             **git_state(),
         }
-        resumed_from = json.loads(run_meta.get("resumed_from", "[]")) + [entry]
+        resumed_from = _earlier_resumes(run_meta.get("resumed_from", "[]")) + [entry]
         recorder.write_run_metadata({**run_meta, "config_json": json.dumps(config.to_dict(), sort_keys=True),
                                      "compression": compression, "resumed_from": json.dumps(resumed_from, sort_keys=True)})
     except BaseException:
@@ -543,6 +543,16 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
         worst = rounding.decisions[0] if rounding.decisions else rounding.worst
         raise ResumeError(f"{source}: the last complete iteration ({n - 1}) does not re-check ({worst.path}: "
                           f"{worst.detail}); refusing to continue it (gaps replay recheck shows every difference)")
+
+
+def _earlier_resumes(text: str) -> list:
+    """The record's resumed_from list; a damaged one (hand-edited: not JSON, not a list) is kept
+    as it was, as one entry, so that continuing the record loses none of its history."""
+    try:
+        earlier = json.loads(text)
+    except (ValueError, RecursionError):
+        earlier = None
+    return earlier if isinstance(earlier, list) else [{"unreadable_resumed_from": text}]
 
 
 def _float64_batch(it: IterationDone) -> bool:

@@ -44,19 +44,37 @@ def is_decision_field(path: str) -> bool:
     return leaf(path) in DECISION_FIELDS
 
 
+def _precision(a: np.ndarray, b: np.ndarray) -> np.dtype:
+    """The float type whose last bit a difference is counted in: the less precise of the two
+    fields' (a float32 record's states are counted in float32 ulps); float64 for other types."""
+    kinds = [x.dtype for x in (a, b) if x.dtype.kind == "f"]
+    return min(kinds, key=lambda d: np.finfo(d).precision) if kinds else np.dtype(np.float64)
+
+
 def ulps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Elementwise distance in ulps of the field's largest magnitude (over all entries of both;
-    for a scalar, its own): 0 where equal (NaN = NaN), inf where one is NaN or infinite and the
-    other not. The field's scale, not each entry's, because entries that are sums cancelling to
-    near zero (a per-trajectory gradient, an inner product) carry the rounding of their terms."""
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    for a scalar, its own), in the field's own precision (float32 fields in float32 ulps): 0 where
+    equal (NaN = NaN, +0 = -0), inf where one is NaN or infinite and the other not. The field's
+    scale, not each entry's, because entries that are sums cancelling to near zero (a
+    per-trajectory gradient, an inner product) carry the rounding of their terms."""
+    a, b = np.asarray(a), np.asarray(b)
+    precision = _precision(a, b)
+    a, b = a.astype(np.float64), b.astype(np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
         finite = np.concatenate([np.abs(a[np.isfinite(a)]).ravel(), np.abs(b[np.isfinite(b)]).ravel()])
-        scale = np.spacing(finite.max(initial=0.0)) if finite.size else np.spacing(0.0)
+        m = finite.max(initial=0.0)
+        scale = float(np.spacing(precision.type(m)))
+        if not math.isfinite(scale):  # m beyond the less precise type's range (a float32 vs float64 field)
+            scale = float(np.spacing(m))
         out = np.abs(a - b) / scale
     same = (a == b) | (np.isnan(a) & np.isnan(b))
     out = np.where(same, 0.0, out)
     return np.where(np.isfinite(out), out, np.inf)
+
+
+def _bitwise_same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Entries equal as recorded: the same number with the same sign (+0 is not -0), or both NaN."""
+    return ((a == b) & (np.signbit(a) == np.signbit(b))) | (np.isnan(a) & np.isnan(b))
 
 
 @dataclass
@@ -81,12 +99,12 @@ class Discrepancy:
     def line(self) -> str:
         size = ""
         if self.kind == "value" and math.isfinite(self.ulps):
-            size = f" (|Δ| {self.abs_difference:.3g}, {_ulps_text(self.ulps)}"
+            size = f" (|Δ| {self.abs_difference:.3g}, {ulps_text(self.ulps)}"
             size += f", {self.entries} entries)" if self.entries > 1 else ")"
         return f"iteration {self.iteration}: {self.what}: {self.path}: {self.detail}{size}"
 
 
-def _ulps_text(u: float) -> str:
+def ulps_text(u: float) -> str:
     return f"{u:.0f} ulps" if u >= 10 else f"{u:.3g} ulp{'s' if u != 1 else ''}"
 
 
@@ -110,10 +128,14 @@ def compare_values(a, b, path: str, iteration: int, what: str, out: list[Discrep
             out.append(Discrepancy(iteration, what, path, "decision", f"shape {a.shape} vs {b.shape}"))
             return
         floats = a.dtype.kind == "f" and b.dtype.kind == "f"
-        if np.array_equal(a, b, equal_nan=floats):
+        if floats:
+            differ = ~_bitwise_same(a, b)
+            if not differ.any():
+                return
+        elif np.array_equal(a, b):
             return
         if not floats or (kind or ("decision" if is_decision_field(path) else "value")) == "decision":
-            differ = ~((a == b) | (np.isnan(a) & np.isnan(b))) if floats else (a != b)
+            differ = differ if floats else (a != b)
             idx = np.argwhere(differ)
             first = tuple(int(i) for i in idx[0]) if idx.size else ()
             at = f"[{', '.join(map(str, first))}]" if first else ""
@@ -130,13 +152,15 @@ def compare_values(a, b, path: str, iteration: int, what: str, out: list[Discrep
                                    f"defined in one, NaN in the other at {int(nan_mismatch.sum())} entries; first "
                                    f"[{', '.join(map(str, i))}]: {_fmt(a[i])} vs {_fmt(b[i])}", entries=int(nan_mismatch.sum())))
             return
-        worst = np.unravel_index(int(np.argmax(u)), u.shape) if u.ndim else ()
+        # the largest distance; where every distance is 0 (only the sign of a zero differs), the first such entry
+        flat = int(np.argmax(u)) if u.max() > 0 else int(np.argmax(differ.ravel()))
+        worst = np.unravel_index(flat, u.shape) if u.ndim else ()
         at = f"[{', '.join(str(int(i)) for i in worst)}]" if u.ndim else ""
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):
             diff = np.abs(a.astype(float) - b.astype(float))
         out.append(Discrepancy(iteration, what, path + at if u.ndim else path, "value",
                                f"{_fmt(a[worst])} vs {_fmt(b[worst])}", float(u[worst]),
-                               float(np.nanmax(diff)) if np.isfinite(diff).any() else math.inf, int((u > 0).sum())))
+                               float(np.nanmax(diff)) if np.isfinite(diff).any() else math.inf, int(differ.sum())))
     elif isinstance(a, dict) and isinstance(b, dict):
         if set(a) != set(b):
             out.append(Discrepancy(iteration, what, path, "decision", f"keys {sorted(a)} vs {sorted(b)}"))
@@ -146,7 +170,7 @@ def compare_values(a, b, path: str, iteration: int, what: str, out: list[Discrep
         for f in fields(a):
             compare_values(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}", iteration, what, out, kind)
     elif isinstance(a, float) and isinstance(b, float):
-        if a == b or (math.isnan(a) and math.isnan(b)):
+        if (a == b and math.copysign(1.0, a) == math.copysign(1.0, b)) or (math.isnan(a) and math.isnan(b)):
             return
         k = kind or ("decision" if is_decision_field(path) else "value")
         if k == "decision" or math.isnan(a) or math.isnan(b):
@@ -164,14 +188,25 @@ def compare_values(a, b, path: str, iteration: int, what: str, out: list[Discrep
 
 @dataclass
 class RoundingSummary:
-    """All discrepancies of a comparison, told apart."""
+    """All discrepancies of a comparison, told apart. The lists may hold only the first of many
+    (`diff` keeps a bounded number per kind, and the worst value); the counts are of all."""
 
     decisions: list[Discrepancy] = field(default_factory=list)
     values: list[Discrepancy] = field(default_factory=list)
+    decision_count: int = 0  # how many differ in all (at least the listed ones)
+    value_count: int = 0
 
     @classmethod
     def of(cls, discrepancies: list[Discrepancy]) -> "RoundingSummary":
         return cls([d for d in discrepancies if d.kind == "decision"], [d for d in discrepancies if d.kind == "value"])
+
+    @property
+    def n_decisions(self) -> int:
+        return max(self.decision_count, len(self.decisions))
+
+    @property
+    def n_values(self) -> int:
+        return max(self.value_count, len(self.values))
 
     @property
     def max_ulps(self) -> float:
@@ -186,14 +221,14 @@ class RoundingSummary:
 
     def sentence(self, bound: float = ULP_BOUND) -> str:
         """e.g. 'decisions: identical; values: within 3 ulps (max at iteration 20, search 0...rayleigh_p)'."""
-        decisions = "identical" if not self.decisions else f"{len(self.decisions)} differ (first: {self.decisions[0].line()})"
+        decisions = "identical" if not self.decisions else f"{self.n_decisions} differ (first: {self.decisions[0].line()})"
         worst = self.worst
         if worst is None:
             values = "identical"
         else:
             verdict = "within" if worst.ulps <= bound else f"beyond the bound of {bound:.0f} ulps:"
-            n = len(self.values)
-            values = (f"{verdict} {_ulps_text(worst.ulps)} (max at iteration {worst.iteration}, {worst.path}; "
+            n = self.n_values
+            values = (f"{verdict} {ulps_text(worst.ulps)} (max at iteration {worst.iteration}, {worst.path}; "
                       f"{n} field{'s differ' if n != 1 else ' differs'})")
         return f"decisions: {decisions}; values: {values}"
 
@@ -202,5 +237,7 @@ class RoundingSummary:
         return {"decisions_identical": not self.decisions, "values_identical": not self.values,
                 "max_ulps": self.max_ulps, "ulp_bound": bound, "within_bound": self.within(bound),
                 "max_at": None if worst is None else {"iteration": worst.iteration, "field": worst.path},
+                "decisions_differing": self.n_decisions, "values_differing": self.n_values,
+                "differences_listed": len(self.decisions) + len(self.values),
                 "decision_differences": [d.as_dict() for d in self.decisions],
                 "value_differences": [d.as_dict() for d in self.values]}

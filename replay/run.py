@@ -177,10 +177,14 @@ class Run:
             resumed = []
         resumed = [r for r in resumed if isinstance(r, dict)] if isinstance(resumed, list) else []
         parts, start = [], 0
-        for r in resumed:
+        for r in resumed:  # hand-edited metadata may hold anything: read what is plausible, never raise
             source = r.get("source_platform")
             parts.append((start, source if isinstance(source, dict) else {}))
-            start = int(r.get("resumed_at_iteration", start)) if str(r.get("resumed_at_iteration", "")).isdigit() else start
+            at = r.get("resumed_at_iteration")
+            if isinstance(at, str) and at.isascii() and at.isdigit() and len(at) <= 18:
+                at = int(at)
+            if isinstance(at, int) and not isinstance(at, bool) and at >= 0:
+                start = at
         parts.append((start, self.platform or {}))
         return parts
 

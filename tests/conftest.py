@@ -81,6 +81,18 @@ def assert_identical(path, reference) -> None:
             assert a == b, f"{topic} message {i} differs"
 
 
+def cli_in_process(capsys, *args: str) -> tuple[int, str, str]:
+    """The `gaps` command line in this process (fast): (exit code, stdout, stderr)."""
+    from replay.cli import main  # noqa: PLC0415
+
+    try:
+        code = main(list(args))
+    except SystemExit as e:  # argparse errors
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
 def write_events(path, events) -> None:
     """A record of `events` as `gaps.train` would have emitted them (e.g. tampered copies)."""
     rec = McapRecorder(path, command_line=["test"])

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import record_run
+from conftest import cli_in_process, record_run
 
 import replay
 from gaps import Config, train
@@ -29,7 +29,6 @@ from gaps.lqr_exact import expected_return_grad_offset
 from gaps.split_test import SplitTestSettings, decide
 from recorders.mcap_recorder import McapRecorder
 from replay.calibrate import SearchGradients, calibrate, null_valid_counts, search_gradients
-from replay.cli import main
 from replay.truth import search_truth, truth
 
 REPO = Path(__file__).resolve().parent.parent
@@ -287,14 +286,7 @@ def gaps_cli(*args):
                           env=env)
 
 
-def _main(capsys, *args):
-    """The command line in-process (fast): (exit code, stdout, stderr)."""
-    try:
-        code = main(list(args))
-    except SystemExit as e:  # argparse errors
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
+_main = cli_in_process
 
 
 def test_cli_calibrate_and_truth(retry_record, tmp_path, capsys):

@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import record_run, write_events
+from conftest import cli_in_process, record_run, write_events
 
 from gaps import Config, cpu_dispatch
 from gaps.events import SplitSearched
@@ -277,3 +277,191 @@ def test_records_made_before_the_pin_recheck_within_the_bound():
     for name in ("legacy-lqr1d-gaps.mcap", "legacy-minigolf-gaps.mcap"):
         report = recheck(open_run(REPO / "tests" / "data" / name))
         assert report.ok and not report.rounding.decisions, (name, report.rounding.sentence())
+
+
+# -- hostile input: damaged platform metadata, odd flags, other float types (review of issue 18) ---------
+
+cli = cli_in_process
+
+
+def with_metadata(source: Path, dest: Path, **changes) -> Path:
+    """A copy of the record `source` whose metadata record NAME (dots as "__": gaps__platform) is
+    changes[NAME](its string map), as a hand-edited record would be: messages copied as they are."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    edits = {name.replace("__", "."): edit for name, edit in changes.items()}
+    with open(source, "rb") as f, open(dest, "wb") as g:
+        reader, writer = make_reader(f), Writer(g)
+        writer.start(profile="gaps", library="test")
+        schemas, channels = {}, {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                               schemas[schema.id], channel.metadata)
+            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        for m in reader.iter_metadata():
+            edit = edits.get(m.name, lambda meta: meta)
+            writer.add_metadata(m.name, edit(dict(m.metadata)))
+        writer.finish()
+    return dest
+
+
+DAMAGED = {  # what a hand-edited or corrupted record may hold where gaps.platform / resumed_from belong
+    "colliding keys": {"gaps__platform": lambda m: {**m, "cpu.model.extra": "x", "numpy": "flat"}},
+    "no numerics line": {"gaps__platform": lambda m: {k: v for k, v in m.items() if k != "numerics"}},
+    "huge values": {"gaps__platform": lambda m: {**m, "cpu.model": "x" * 200_000, "numerics": "y" * 200_000}},
+    "resumed at a non-ASCII digit": {"gaps__run": lambda m: {**m, "resumed_from": '[{"resumed_at_iteration": "\u00b2"}]'}},
+    "resumed at 5000 digits": {"gaps__run": lambda m: {**m, "resumed_from": json.dumps([{"resumed_at_iteration": "9" * 5000}])}},
+    "resumed_from a dict": {"gaps__run": lambda m: {**m, "resumed_from": '{"resumed_at_iteration": 3}'}},
+    "resumed_from not JSON": {"gaps__run": lambda m: {**m, "resumed_from": "[{"}},
+    "source platform junk": {"gaps__run": lambda m: {**m, "resumed_from": json.dumps(
+        [{"resumed_at_iteration": 5, "source_platform": {"numerics": [1], "a.b": 1, "a.b.c": {"d": 2}}}])}},
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGED))
+def test_a_damaged_platform_record_is_read_and_shown_never_a_traceback(tmp_path, capsys, damage):
+    damaged = with_metadata(SAMPLE, tmp_path / "damaged.mcap", **DAMAGED[damage])
+    code, text, err = cli(capsys, "replay", "info", str(damaged))
+    assert code == 0 and not err and "platform:" in text
+    assert max(len(line) for line in text.splitlines()) < 2000  # a recorded value is shown cut, not whole
+    code, text, _ = cli(capsys, "replay", "info", "--json", str(damaged))
+    assert code == 0 and isinstance(json.loads(text)["platform"], dict)
+    for a, b in ((SAMPLE, damaged), (damaged, SAMPLE)):  # the damaged side as A and as B
+        code, text, err = cli(capsys, "replay", "diff", str(a), str(b))
+        assert code == 0 and text.startswith("identical") and not err
+    assert all(isinstance(start, int) and start >= 0 for start, _ in open_run(damaged).platforms)
+
+
+def test_platform_json_keeps_every_key_of_a_colliding_map():
+    from recorders.platform_info import as_json
+
+    nested = as_json({"cpu": "flat", "cpu.model": "M", "a.b": "1", "a.b.c": "2", "x.y": "3"})
+    assert nested == {"cpu": "flat", "cpu.model": "M", "a": {"b": "1"}, "a.b.c": "2", "x": {"y": "3"}}
+    assert as_json("not a map") is None
+
+
+@pytest.mark.parametrize("resumed_from", ['{"a": 1}', "[{", "7"])
+def test_resume_of_a_record_with_a_damaged_resumed_from_keeps_it(tmp_path, capsys, resumed_from):
+    damaged = with_metadata(SAMPLE, tmp_path / "damaged.mcap", gaps__run=lambda m: {**m, "resumed_from": resumed_from})
+    out = tmp_path / "more.mcap"
+    code, _, err = cli(capsys, "resume", str(damaged), "--iterations", "31", "--out", str(out), "--no-rerun", "--quiet")
+    assert code == 0, err
+    history = json.loads(open_run(out).metadata["gaps.run"]["resumed_from"])
+    assert history[0] == {"unreadable_resumed_from": resumed_from} and history[1]["resumed_at_iteration"] == 30
+
+
+@pytest.mark.parametrize("tolerance", ["-1", "nan", "inf", "-inf"])
+def test_diff_refuses_a_tolerance_that_is_not_a_finite_count_of_ulps(capsys, tolerance):
+    code, text, err = cli(capsys, "replay", "diff", str(SAMPLE), str(SAMPLE), f"--tolerance={tolerance}")
+    assert code == 2 and not text and len(err.strip().splitlines()) == 1 and "--tolerance" in err
+
+
+def test_diff_counts_every_difference_not_only_the_listed_ones(tmp_path, capsys, sample_events, monkeypatch):
+    """diff lists a bounded number of differences per kind (MAX_LISTED; here 5, to keep the record
+    small): the counts in the sentence and the JSON are of all of them."""
+    import sys
+
+    from gaps.events import IterationDone
+
+    diff_module = sys.modules["replay.diff"]  # (`replay.diff` is also the function)
+
+    monkeypatch.setattr(diff_module, "MAX_LISTED", 5)
+    nudged = [dataclasses.replace(e, grad_norm=float(np.nextafter(e.grad_norm, np.inf)))
+              if isinstance(e, IterationDone) else e for e in sample_events]
+    write_events(tmp_path / "a.mcap", sample_events)
+    write_events(tmp_path / "b.mcap", nudged)
+    result = diff(tmp_path / "a.mcap", tmp_path / "b.mcap")
+    assert result.equal_up_to_rounding and len(result.rounding.values) == 5
+    assert result.rounding.n_values == 30 and "30 fields differ" in result.rounding.sentence()
+    code, text, _ = cli(capsys, "replay", "diff", "--json", str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap"))
+    js = json.loads(text)
+    assert code == 1 and js["values_differing"] == 30 and js["differences_listed"] == 5
+
+
+def test_float32_fields_are_counted_in_float32_ulps():
+    one = np.float32(1.0)
+    assert ulps(np.array([one]), np.array([np.nextafter(one, np.float32(2))]))[0] == 1.0
+    # a float32 record's states against a float64 record's: counted in the coarser type's ulps
+    assert ulps(np.array([one]), np.array([1.0 + 2 ** -24]))[0] == 0.5
+    assert ulps(np.float64(1.0), np.nextafter(1.0, 2.0)) == 1.0  # float64 unchanged
+
+
+def test_a_float32_record_one_float32_ulp_off_is_equal_up_to_rounding(tmp_path, sample_events):
+    from recorders.mcap_recorder import McapRecorder
+    from gaps.events import IterationDone
+
+    def write(path, events):
+        rec = McapRecorder(path, command_line=["test"], record_dtype="float32")
+        for e in events:
+            rec.record(e)
+        rec.close()
+
+    i, it = next((i, e) for i, e in enumerate(sample_events) if isinstance(e, IterationDone) and e.iteration == 3)
+    states = it.batch.states.astype(np.float32)
+    states[0, 1, 0] = np.nextafter(states[0, 1, 0], np.float32(np.inf))
+    moved = list(sample_events)
+    moved[i] = dataclasses.replace(it, batch=dataclasses.replace(it.batch, states=states.astype(np.float64)))
+    write(tmp_path / "a.mcap", sample_events)
+    write(tmp_path / "b.mcap", moved)
+    result = diff(tmp_path / "a.mcap", tmp_path / "b.mcap")
+    assert result.equal_up_to_rounding and "states" in result.first.path, result.detail
+    assert result.rounding.max_ulps <= 1.0
+
+
+def test_the_sign_of_a_zero_is_a_value_of_zero_ulps_or_a_changed_decision():
+    out: list[Discrepancy] = []
+    compare_values(np.array([0.0, 1.0]), np.array([-0.0, 1.0]), "search 0.ci_low", 4, "split search", out)
+    (d,) = out
+    assert d.kind == "value" and d.ulps == 0 and d.path.endswith("ci_low[0]") and "-0.0" in d.detail
+    assert RoundingSummary.of(out).within() and d.entries == 1
+    out = []
+    compare_values(np.array([0.0]), np.array([-0.0]), "update.params_after", 4, "iteration", out)
+    assert [d.kind for d in out] == ["decision"]  # a parameter's sign decides arctan2 & co
+    out = []
+    compare_values(0.0, -0.0, "scalars.J", 4, "iteration", out)
+    assert [(d.kind, d.ulps) for d in out] == [("value", 0.0)]
+
+
+def test_diff_of_a_record_with_a_zero_of_the_other_sign_names_the_field(tmp_path, sample_events):
+    i, s = next((i, e) for i, e in enumerate(sample_events) if isinstance(e, SplitSearched)
+                and (e.result.test.ci_low == 0).any())
+    ci_low = s.result.test.ci_low.copy()
+    ci_low[np.argmax(ci_low == 0)] = -0.0
+    events = list(sample_events)
+    events[i] = dataclasses.replace(s, result=dataclasses.replace(s.result, test=dataclasses.replace(s.result.test,
+                                                                                                      ci_low=ci_low)))
+    write_events(tmp_path / "a.mcap", sample_events)
+    write_events(tmp_path / "b.mcap", events)
+    result = diff(tmp_path / "a.mcap", tmp_path / "b.mcap")
+    assert result.equal_up_to_rounding and "ci_low" in result.detail and "encoding" not in result.detail
+
+
+def test_empty_pin_variables_count_as_unset_and_an_unknown_opt_out_is_named(tmp_path):
+    probe = ("import json, os, gaps; from gaps import cpu_dispatch as c; "
+             "print(json.dumps([c.outcome(), os.environ['OPENBLAS_CORETYPE']]))")
+    env = {**unpinned_environment(), "PYTHONPATH": str(REPO), "OPENBLAS_CORETYPE": "", cpu_dispatch.OPT_OUT: "off"}
+    child = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, env=env)
+    outcome, core = json.loads(child.stdout)
+    if platform.machine() in cpu_dispatch.X86_64:
+        assert outcome["applied"] == "yes" and core == cpu_dispatch.BLAS_CORE
+    assert "GAPS_CPU_DISPATCH='off'" in outcome["ignored"]
+    warned = gaps("replay", "info", str(SAMPLE), env={cpu_dispatch.OPT_OUT: "off"})
+    assert warned.returncode == 0 and "warning: ignored GAPS_CPU_DISPATCH='off'" in warned.stderr
+
+
+def test_describe_looks_package_versions_up_once_per_process(monkeypatch):
+    """describe() runs at every run's start; importlib.metadata scans sys.path at each look-up."""
+    from recorders import platform_info
+
+    calls = []
+    real = platform_info.importlib_metadata.version
+    monkeypatch.setattr(platform_info.importlib_metadata, "version", lambda name: calls.append(name) or real(name))
+    if hasattr(platform_info._version, "cache_clear"):
+        platform_info._version.cache_clear()
+    for _ in range(3):
+        platform_info.describe()
+    assert sorted(calls) == sorted(set(platform_info.NUMERIC_VERSIONS) - {"numpy"})
