@@ -62,11 +62,15 @@ def pin() -> dict[str, str]:
         _outcome.update(applied="no", reason=f"{platform.machine()}: the pin is for x86-64 only")
     elif choice.lower() == "native":
         _outcome.update(applied="no", reason=f"{OPT_OUT}=native")
-    elif _numpy_loaded():
-        same = all(os.environ.get(k) == v for k, v in PINNED_ENVIRONMENT.items())
-        _outcome.update(applied="yes" if same else "no",
-                        reason="set before numpy was imported (inherited)" if same
-                        else "numpy was imported before gaps: it keeps the paths it chose")
+    elif _numpy_loaded():  # numpy read the environment this process started with (a child inherits the pin)
+        differ = [k for k, v in PINNED_ENVIRONMENT.items() if os.environ.get(k) != v]
+        if not differ:
+            _outcome.update(applied="yes", reason="set before numpy was imported (inherited)")
+        elif len(differ) < len(PINNED_ENVIRONMENT):
+            _outcome.update(applied="partly", reason=f"set before numpy was imported (inherited), but for the user's "
+                                                     f"{', '.join(differ)}")
+        else:
+            _outcome.update(applied="no", reason="numpy was imported before gaps: it keeps the paths it chose")
     else:
         kept = []
         for name, value in PINNED_ENVIRONMENT.items():

@@ -41,7 +41,8 @@ def leaf(path: str) -> str:
 
 
 def is_decision_field(path: str) -> bool:
-    return leaf(path) in DECISION_FIELDS
+    """A field of DECISION_FIELDS or inside one (update.optimizer_state.m: Adam's moments)."""
+    return any(part.split("[", 1)[0].strip() in DECISION_FIELDS for part in path.split("."))
 
 
 def _precision(a: np.ndarray, b: np.ndarray) -> np.dtype:

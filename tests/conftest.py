@@ -29,8 +29,11 @@ def pytest_configure(config) -> None:
     only with the pinned CPU paths: refuse to run without them, saying why."""
     outcome = cpu_dispatch.outcome()
     if platform.machine() in cpu_dispatch.X86_64 and outcome.get("applied") != "yes":
+        kept = [name for name in ("NPY_ENABLE_CPU_FEATURES", *cpu_dispatch.PINNED_ENVIRONMENT, cpu_dispatch.OPT_OUT)
+                if name in outcome.get("reason", "")]  # the variables that stopped the pin
+        how = f"; run them without it: env {' '.join(f'-u {n}' for n in kept)} make test" if kept else ""
         raise pytest.UsageError("the tests need numpy's and OpenBLAS's CPU paths pinned (gaps.cpu_dispatch): "
-                                f"{outcome.get('reason', 'pin() did not run')}")
+                                f"{outcome.get('reason', 'pin() did not run')}{how}")
 
 
 def assert_same(a, b, path: str = "event") -> None:

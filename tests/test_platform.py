@@ -465,3 +465,41 @@ def test_describe_looks_package_versions_up_once_per_process(monkeypatch):
     for _ in range(3):
         platform_info.describe()
     assert sorted(calls) == sorted(set(platform_info.NUMERIC_VERSIONS) - {"numpy"})
+
+
+@x86_only
+def test_a_child_that_imports_numpy_first_reports_the_users_variable_as_partly_pinned():
+    """A Ray worker of a run whose user kept OPENBLAS_NUM_THREADS=2: numpy loads first, with the
+    inherited pin but for that variable -- partly pinned, not 'not pinned'."""
+    env = {**unpinned_environment(), **cpu_dispatch.PINNED_ENVIRONMENT, "OPENBLAS_NUM_THREADS": "2",
+           "PYTHONPATH": str(REPO)}
+    child = subprocess.run([sys.executable, "-c", "import json, numpy, gaps; print(json.dumps(gaps.cpu_dispatch.outcome()))"],
+                           capture_output=True, text=True, timeout=120, env=env)
+    outcome = json.loads(child.stdout)
+    assert outcome["applied"] == "partly" and "OPENBLAS_NUM_THREADS" in outcome["reason"], outcome
+
+
+@x86_only
+def test_the_suite_refuses_to_run_unpinned_and_says_how_to_run_it():
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "4"}
+    refused = subprocess.run([sys.executable, "-m", "pytest", "tests/test_layout.py", "--collect-only", "-q",
+                              "-p", "no:cacheprovider"], capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
+    assert refused.returncode != 0 and "env -u OPENBLAS_NUM_THREADS make test" in refused.stdout + refused.stderr
+
+
+def test_diff_compares_the_optimizer_state_as_a_decision(tmp_path):
+    """docs/reproducibility.md: the optimizer state is a decision (as recheck compares it); its
+    entries (update.optimizer_state.m, .v) must not be told apart as values by their own names."""
+    from gaps.events import IterationDone
+
+    events = record_run(Config(env="lqr1d", algo="gaps", iterations=3, seed=0, optimizer="adam"),
+                        tmp_path / "adam.mcap").events
+    i, it = next((i, e) for i, e in enumerate(events) if isinstance(e, IterationDone))
+    moved = list(events)
+    moved[i] = dataclasses.replace(it, optimizer_state={**it.optimizer_state,
+                                                        "m": np.nextafter(it.optimizer_state["m"], np.inf)})
+    write_events(tmp_path / "a.mcap", events)
+    write_events(tmp_path / "b.mcap", moved)
+    result = diff(tmp_path / "a.mcap", tmp_path / "b.mcap")
+    assert not result.equal_up_to_rounding and result.rounding.decisions
+    assert result.rounding.decisions[0].path == "update.optimizer_state.m"
