@@ -29,8 +29,11 @@ def pytest_configure(config) -> None:
     only with the pinned CPU paths: refuse to run without them, saying why."""
     outcome = cpu_dispatch.outcome()
     if platform.machine() in cpu_dispatch.X86_64 and outcome.get("applied") != "yes":
+        kept = [name for name in ("NPY_ENABLE_CPU_FEATURES", *cpu_dispatch.PINNED_ENVIRONMENT, cpu_dispatch.OPT_OUT)
+                if name in outcome.get("reason", "")]  # the variables that stopped the pin
+        how = f"; run them without it: env {' '.join(f'-u {n}' for n in kept)} make test" if kept else ""
         raise pytest.UsageError("the tests need numpy's and OpenBLAS's CPU paths pinned (gaps.cpu_dispatch): "
-                                f"{outcome.get('reason', 'pin() did not run')}")
+                                f"{outcome.get('reason', 'pin() did not run')}{how}")
 
 
 def assert_same(a, b, path: str = "event") -> None:
@@ -79,6 +82,18 @@ def assert_identical(path, reference) -> None:
         assert len(got[topic]) == len(want[topic]), (topic, len(got[topic]), len(want[topic]))
         for i, (a, b) in enumerate(zip(got[topic], want[topic])):
             assert a == b, f"{topic} message {i} differs"
+
+
+def cli_in_process(capsys, *args: str) -> tuple[int, str, str]:
+    """The `gaps` command line in this process (fast): (exit code, stdout, stderr)."""
+    from replay.cli import main  # noqa: PLC0415
+
+    try:
+        code = main(list(args))
+    except SystemExit as e:  # argparse errors
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
 def write_events(path, events) -> None:
