@@ -30,6 +30,7 @@ import argparse  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
+import gaps  # noqa: E402, F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np  # noqa: E402
 
 from gaps import Config, ListRecorder, train  # noqa: E402

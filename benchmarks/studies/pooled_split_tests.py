@@ -37,6 +37,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import gaps  # noqa: E402, F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np  # noqa: E402
 
 import replay  # noqa: E402
@@ -98,8 +99,16 @@ def analyse(path: Path, env: str, windows: tuple[int, ...], truth_count: int, ep
             what = replay.whatif(run, index, window=w, split_test="inner-product", correction="none")
             decisions[str(w)] = what.result.test.valid.tolist()
             pooled[str(w)] = len(what.pooled_iterations) or 1
+        first = t.candidates[0] if t.candidates else None
+        region = run.params_at(s.iteration).reshape(-1, run.started.params_per_region)[s.result.region]
         per_search.append({
             "search": index, "iteration": s.iteration, "found": s.result.found, "chosen": s.result.chosen,
+            "region": s.result.region, "theta": region.tolist(),
+            "convergence_statistic": run.iteration(s.iteration).convergence_statistic,
+            # E g_l + E g_r is the region's true gradient, the same for every candidate
+            "parent_gradient": None if first is None else (first.mean_left + first.mean_right).tolist(),
+            "parent_se": None if first is None else (first.se_left + first.se_right).tolist(),
+            "batch_ess": None if s.result.pool is None else s.result.pool.batch_ess.tolist(),
             "chosen_rank": t.chosen_rank, "chosen_indistinguishable_from_best": t.chosen_indistinguishable_from_best,
             "opposite": [x.opposite for x in t.candidates], "improvement": [x.improvement for x in t.candidates],
             "decisions": decisions, "pooled": pooled,
@@ -233,6 +242,29 @@ def cmd_report(args) -> int:
             else:
                 gaps_, target = "", f"mean {mean:.2f} vs {bound}"
             print(f"| {w} | {js} | {gaps_} | {mean:.2f} | {params} | {splits} | {stopped} | {target} |")
+        print()
+    diagnosed = [r for r in rows if r["env"] == "minigolf" and r["window"] == 10]
+    if diagnosed:
+        print("#### Minigolf's expansion attempts (K = 10): where the paper's stop rule ended them\n")
+        print("Every recorded search of the K = 10 runs: the searching region's theta, its true gradient "
+              "(E g_l + E g_r by the truth episodes, with a bound on its standard error), the convergence "
+              "statistic that triggered the attempt, the batches pooled and the smallest per-batch ESS / N "
+              "of the window, the candidates truly opposite / not / undetermined, and the valid candidates "
+              "re-decided with K = 1 and with the run's K = 10.\n")
+        print("| seed | search | iteration | theta | true gradient (se) | T | pooled | min ESS_b / N "
+              "| opposite / not / undet. | valid K=1 / K=10 |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in sorted(diagnosed, key=lambda r: r["seed"]):
+            n = r["config"]["batch"]
+            for t in r["truth"]:
+                opp = np.array(t["opposite"])
+                grad = t.get("parent_gradient") or [float("nan")]
+                se = t.get("parent_se") or [float("nan")]
+                ess = min(t["batch_ess"]) / n if t.get("batch_ess") else float("nan")
+                print(f"| {r['seed']} | {t['search']} | {t['iteration']} | {t['theta'][0]:.3f} | "
+                      f"{grad[0]:.2f} ({se[0]:.2f}) | {t['convergence_statistic']:.2f} | {t['pooled']['10']} | "
+                      f"{ess:.2f} | {int((opp == 'yes').sum())} / {int((opp == 'no').sum())} / "
+                      f"{int((opp == 'undetermined').sum())} | {sum(t['decisions']['1'])} / {sum(t['decisions']['10'])} |")
         print()
     print("Cost per run (seconds, median over seeds): training, calibration, truth.\n")
     print("| env | K | train | calibrate | truth |")
