@@ -12,8 +12,8 @@ pooled, importance-weighted gradient terms of the region (once per attempt; an a
 several searches shares them, so this is the costliest case). The iteration's own gradient
 estimate is the same either way and is subtracted (`gradient only`).
 
-Measured side by side: the two are alternated round by round (medians of R calls per round,
-median over rounds), so machine load affects both alike. Target: pooled <= 3x the single search.
+Measured side by side: the two are alternated round by round (medians of R calls per round, in
+process CPU time, median over rounds), so machine load affects both alike. Target: pooled <= 3x the single search.
 The search timed is the run's first whose pool holds all 10 batches. Also printed for scale: the
 single-batch search on one batch of K N = 1000 trajectories (what the pooled search's work grows
 like), and the same figures for Minigolf (preset with retries, N=100, H=200).
@@ -71,11 +71,12 @@ def first_attempt(config: Config):
 
 
 def timed(fn, calls: int) -> float:
+    """Median process CPU time of one call (CPU time: other processes' share of the cores is not counted)."""
     times = []
     for _ in range(calls):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return statistics.median(times)
 
 

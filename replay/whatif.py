@@ -225,9 +225,15 @@ def plot_whatif(w: WhatIf, path) -> None:
         bottom.set_ylabel("p-value after the correction")
     top.set_ylabel("||g_left|| + ||g_right||")
     bottom.set_xlabel(f"threshold on axis {w.axis} (region {w.region})")
+    def batches(pool_size: int) -> str:  # (a pooled search, --split-window)
+        return f", {pool_size} batches" if pool_size > 1 else ""
+
+    recorded_pool = 0 if w.recorded.pool is None else len(w.recorded.pool.iterations)
     top.set_title(f"search {w.search_index} at iteration {w.iteration}: alpha {w.alpha}, {w.candidate_set}\n"
-                  f"circles recorded ({w.recorded_test}/{w.recorded_correction}), crosses what-if "
-                  f"({w.split_test}/{w.correction}); green valid, red invalid, grey untested", fontsize=9)
+                  f"circles recorded ({w.recorded_test}/{w.recorded_correction}{batches(recorded_pool)}), crosses "
+                  f"what-if ({w.split_test}/{w.correction}{batches(len(w.pooled_iterations))})"
+                  + ("\n" if recorded_pool > 1 or w.pooled_iterations else "; ")
+                  + "green valid, red invalid, grey untested", fontsize=9)
     top.legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)

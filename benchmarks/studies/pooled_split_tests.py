@@ -245,7 +245,7 @@ def cmd_report(args) -> int:
         print()
     diagnosed = [r for r in rows if r["env"] == "minigolf" and r["window"] == 10]
     if diagnosed:
-        print("#### Minigolf's expansion attempts (K = 10): where the paper's stop rule ended them\n")
+        print("### (d) Minigolf's expansion attempts (K = 10): where the paper's stop rule ended them\n")
         print("Every recorded search of the K = 10 runs: the searching region's theta, its true gradient "
               "(E g_l + E g_r by the truth episodes, with a bound on its standard error), the convergence "
               "statistic that triggered the attempt, the batches pooled and the smallest per-batch ESS / N "
@@ -266,7 +266,7 @@ def cmd_report(args) -> int:
                       f"{ess:.2f} | {int((opp == 'yes').sum())} / {int((opp == 'no').sum())} / "
                       f"{int((opp == 'undetermined').sum())} | {sum(t['decisions']['1'])} / {sum(t['decisions']['10'])} |")
         print()
-    print("Cost per run (seconds, median over seeds): training, calibration, truth.\n")
+    print("### Cost per run\n\nSeconds, median over seeds: training, calibration, truth.\n")
     print("| env | K | train | calibrate | truth |")
     print("|---|---|---|---|---|")
     for env in envs:
