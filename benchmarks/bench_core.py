@@ -21,6 +21,7 @@ import argparse
 import statistics
 import time
 
+import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np
 
 from gaps.envs import make_env

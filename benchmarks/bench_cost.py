@@ -49,6 +49,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -31,6 +31,7 @@ import statistics
 import time
 import warnings
 
+import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np
 
 from gaps.mujoco_envs import TASKS, MujocoBatchEnv, default_threads

@@ -17,6 +17,7 @@ import os
 import tempfile
 import time
 
+import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np
 
 from gaps import Config, ListRecorder, train

@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np
 
 from gaps import Config, train

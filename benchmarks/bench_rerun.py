@@ -30,6 +30,7 @@ from pathlib import Path
 os.environ.setdefault("CI", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import gaps  # noqa: E402, F401 - before numpy: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 import numpy as np  # noqa: E402
 
 from bench_record import ant_sized_events  # noqa: E402
