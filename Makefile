@@ -26,7 +26,7 @@ PIP = $(PIP_ENV) $(VPY) -m pip
 
 help:
 	@echo "Targets:"
-	@echo "  make venv       create $(VENV) and install the project (editable) with test extras, pinned by constraints.txt"
+	@echo "  make venv       create $(VENV) and install the project (editable) with the test and analysis extras, pinned by constraints.txt"
 	@echo "  make run        train on lqr1d with GAPS: $(VENV)/bin/gaps train --env lqr1d --algo gaps"
 	@echo "  make test       fast tests: pytest -m \"not slow\""
 	@echo "  make test-slow  only the slow tests: pytest -m slow"
@@ -41,7 +41,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(PIP) install --upgrade pip setuptools wheel
-	$(PIP) install --no-build-isolation -c constraints.txt -e '.[test]'
+	$(PIP) install --no-build-isolation -c constraints.txt -e '.[test,analysis]'
 	touch $@
 
 SAMPLE = sample-lqr1d-gaps

@@ -11,7 +11,7 @@ import math
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from .envs import UnknownEnvironment, env_preset, make_env, preset_table
+from .envs import UnknownEnvironment, did_you_mean, env_preset, make_env, preset_table
 from .gpomdp import BASELINES, ESTIMATORS
 from .optim import OPTIMIZERS, STEP_SCHEDULES
 from .split_test import CORRECTIONS, SPLIT_TESTS
@@ -152,7 +152,8 @@ class Config:
             choices = f.metadata.get("choices")
             value = getattr(self, f.name)
             if choices and value is not None and value not in choices:
-                raise ConfigError(f"{f.name} must be one of {', '.join(choices)}; got {value!r}")
+                raise ConfigError(f"{f.name} must be one of {', '.join(choices)}; got {value!r}"
+                                  f"{did_you_mean(str(value), choices)}")
         checks = [
             (self.iterations is None or self.iterations >= 1, f"iterations must be >= 1; got {self.iterations}"),
             (self.batch >= 2, f"batch (N) must be >= 2; got {self.batch}"),

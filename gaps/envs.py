@@ -9,6 +9,7 @@ arbitrary actions; `gaps.rollout` masks those steps out with its `alive` array.
 
 from __future__ import annotations
 
+import difflib
 import re
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -203,8 +204,26 @@ class UnknownEnvironment(ValueError):
     pass
 
 
+def nearest(name: str, options) -> str | None:
+    """The option a mistyped `name` most likely meant (case aside, or by difflib), or None."""
+    lowered = {o.lower(): o for o in options}
+    if name.lower() in lowered:
+        return lowered[name.lower()]
+    close = difflib.get_close_matches(name.lower(), list(lowered), n=1, cutoff=0.6)
+    return lowered[close[0]] if close else None
+
+
+def did_you_mean(name: str, options) -> str:
+    """'; did you mean 'x'?' for the option nearest a mistyped `name`, or '' when none is near."""
+    if re.fullmatch(r"lqr[1-9][0-9]*", name.lower()) and "lqr1d" in options:  # lqr3 -> lqr3d
+        return f"; did you mean {name.lower() + 'd'!r}?"
+    match = nearest(name, options)
+    return f"; did you mean {match!r}?" if match else ""
+
+
 def _unknown(name: str) -> UnknownEnvironment:
-    return UnknownEnvironment(f"unknown environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    hint = did_you_mean(name, [n for n in ENV_NAMES if n != "lqr<k>d"])
+    return UnknownEnvironment(f"unknown environment {name!r}{hint} (choose one of {', '.join(ENV_NAMES)})")
 
 
 def make_env(name: str, threads: int = 0) -> BatchEnv:

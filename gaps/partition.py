@@ -98,7 +98,7 @@ class Partition:
     def __repr__(self) -> str:
         splits = [f"s[{a}] <= {t:.4g}" for a, t in zip(self.axis, self.threshold) if a >= 0]
         shown = ", ".join(splits[:6]) + (f", ... ({len(splits)} splits)" if len(splits) > 6 else "")
-        return f"Partition({self.n_regions} regions of a {self.state_dim}-D state" + (f"; splits {shown})" if splits else ")")
+        return f"Partition({self.n_regions} region{'s' if self.n_regions != 1 else ''} of a {self.state_dim}-D state" + (f"; splits {shown})" if splits else ")")
 
     @property
     def n_regions(self) -> int:

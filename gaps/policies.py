@@ -235,7 +235,7 @@ class PiecewisePolicy:
         p = self.partition
         base = (f"softmax over {self.base.n_actions} actions" if self.base.kind == "softmax"
                 else f"Gaussian means (dA={self.theta.shape[1]}), sigma={self.sigma:.4g}")
-        return f"PiecewisePolicy({self.n_regions} regions of a {p.state_dim}-D state, {base}, theta={_array_text(self.theta)})"
+        return f"PiecewisePolicy({self.n_regions} region{'s' if self.n_regions != 1 else ''} of a {p.state_dim}-D state, {base}, theta={_array_text(self.theta)})"
 
     def step_scores(self, states, actions, regions) -> np.ndarray:
         """(N, H, M*P): the base score placed in the block of the region each step was in."""

@@ -68,6 +68,42 @@ def _lock(fd: int) -> bool:
     return True
 
 
+def held_by_a_writer(path: str | os.PathLike) -> bool:
+    """Whether a writer holds the file at `path` now (a `gaps train`, resume, to-rerun writing it).
+    Where the kernel lists its locks (/proc/locks) they are read, and nothing is locked: a reader
+    must never make a writer's lock attempt fail. Elsewhere a shared lock is tried for an instant."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    try:
+        with open("/proc/locks") as f:
+            listed = f.read()
+    except OSError:
+        listed = None
+    if listed is not None:
+        ours = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+        for line in listed.splitlines():
+            parts = line.split()  # "1: FLOCK  ADVISORY  WRITE 25135 fe:00:5792538 0 EOF" ("->": a waiter)
+            if len(parts) >= 6 and parts[1] == "FLOCK" and parts[3] == "WRITE" and parts[5] == ours:
+                return True
+        return False
+    if fcntl is None:  # pragma: no cover - not POSIX
+        return False
+    try:  # pragma: no cover - systems without /proc/locks
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:  # pragma: no cover
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except BlockingIOError:  # pragma: no cover
+        return True
+    finally:  # pragma: no cover
+        os.close(fd)
+
+
 def check_name(path: Path) -> None:
     """OSError(ENAMETOOLONG) when the file system cannot hold `path`'s name (checked before creating anything)."""
     parent = path.parent

@@ -4,6 +4,7 @@
     run = replay.open("recordings/sample-lqr1d-gaps.mcap")
     run.policy_at(epoch=1), run.batch(10), run.searches
     replay.recheck(run).ok
+    replay.scalars(["runs/", "other/b.mcap"])   # one tidy table of many runs (pandas)
 
 See docs/replay.md.
 """
@@ -12,10 +13,12 @@ from . import _startup  # noqa: F401 - first: a Ctrl-C during the command's star
 import gaps  # noqa: F401, E402 - before numpy loads: pins its CPU-dependent kernels (gaps.cpu_dispatch)
 from .diff import diff
 from .evaluation import PolicyEvaluation, evaluate
+from .many import find_records, open_many, scalars
 from .recheck import recheck
 from .run import Epoch, Run, open_run, rebuild_policy
 from .whatif import plot_whatif, whatif
 
 open = open_run  # noqa: A001 - `replay.open(path)` reads as intended
 
-__all__ = ["Epoch", "PolicyEvaluation", "Run", "diff", "evaluate", "open", "open_run", "plot_whatif", "rebuild_policy", "recheck", "whatif"]
+__all__ = ["Epoch", "PolicyEvaluation", "Run", "diff", "evaluate", "find_records", "open", "open_many", "open_run",
+           "plot_whatif", "rebuild_policy", "recheck", "scalars", "whatif"]

@@ -8,7 +8,9 @@ above both others, so that every import arrow points one way: gaps <- recorders 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import os
+import re
 import shutil
 import signal
 import sys
@@ -22,13 +24,13 @@ import numpy as np
 
 from gaps import cpu_dispatch
 from gaps.config import Config, ConfigError
-from gaps.envs import ENV_NAMES, env_preset, make_env
+from gaps.envs import ENV_NAMES, did_you_mean, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorder, RecordingExists,
-                                     RecordingWriteError, default_recording_path)
+                                     RecordingWriteError, default_recording_path, git_state)
 from recorders.output import check_name
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.mcap_reader import RecordingError
@@ -38,6 +40,7 @@ from ._startup import is_gaps_command
 from .calibrate import NULLS
 from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .rounding import ULP_BOUND
+from .run import RUN_COLUMNS, SERIES_COLUMNS
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
 from .report import ReportError, report, shown
@@ -64,10 +67,37 @@ last complete iteration); 128+N stopped by signal N after finishing the iteratio
 
 
 class _Parser(argparse.ArgumentParser):
-    """Errors are one line and exit code 2."""
+    """Errors are one line and exit code 2; a mistyped choice gets the nearest one suggested."""
 
     def error(self, message: str) -> typing.NoReturn:
+        mistyped = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if mistyped:  # "...: invalid choice: 'gap'; did you mean 'gaps'? (choose from 'gaps', 'gpomdp')"
+            hint = did_you_mean(mistyped.group(1), re.findall(r"'([^']*)'", mistyped.group(2)))
+            message = message[:mistyped.start(2) - len(" (choose from ")] + hint + message[mistyped.start(2) - len(" (choose from "):]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def version_text() -> str:
+    """The installed version, and the commit of the checkout it runs from (if it is one)."""
+    try:
+        version = importlib.metadata.version("gaps-toolkit")
+    except importlib.metadata.PackageNotFoundError:
+        version = "(not installed as a package)"
+    git = git_state()
+    commit = (f"commit {git['git_commit'][:12]}" + (", with uncommitted changes" if git["git_dirty"] == "true" else "")
+              if git["git_commit"] else git["git_dirty"])
+    return f"gaps-toolkit {version} ({commit}; Python {sys.version.split()[0]})"
+
+
+class _Version(argparse.Action):
+    """--version: computed only when asked (it runs git)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(version_text())
+        parser.exit(0)
 
 
 def _field_type(annotation, hints: dict | None = None) -> type:
@@ -160,6 +190,9 @@ def _add_reproduce_parser(sub) -> None:
     p.add_argument("--executor", choices=EXECUTORS, default="local", help="local (default) or ray")
     p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (default: a local instance)")
     _add_sweep_recording_flags(p)
+    _add_config_flags(p.add_argument_group("settings of every run (as gaps sweep; default: the paper's presets; "
+                                           "e.g. --iterations 5 --eval-episodes 100 for a quick smoke run of the "
+                                           "whole pipeline, which is then not Table 1)"), skip=("env", "algo", "seed"))
 
 
 def _add_no_seed_flag(p) -> None:
@@ -182,6 +215,7 @@ def _add_sweep_recording_flags(p) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="gaps", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action=_Version, help="the version of gaps-toolkit and the commit it runs from")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     train_p = sub.add_parser(
         "train",
@@ -225,14 +259,19 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     _add_sweep_parser(sub)
     rep = sub.add_parser(
-        "report", help="a report of every record under DIR: table, CSV, JSON, figures (reads records only)",
-        description="Read every record (*.mcap) under DIR - no training, no simulation - and write DIR/report.md, "
-        "report.csv, report.json and figures/*.png: per (env, algo) the seeds, the final J (each run's recorded "
-        "evaluation) with a 95% t-interval over seeds, the batch J of the last 10 iterations, parameters, splits, "
-        "iterations and wall time; learning curves, final partitions and final J per seed. A record that cannot be "
-        "read is named and left out.",
+        "report", help="a report of chosen records or of every record under DIR: table, CSV, JSON, figures "
+        "(reads records only)",
+        description="Read the records named - files and folders in any mix, a folder standing for every *.mcap under "
+        "it - with no training and no simulation, and write report.md, report.csv, report.json and figures/*.png: "
+        "per (env, algo) the seeds, the evaluated J (each run's recorded evaluation of its final policy) with a 95% "
+        "t-interval over seeds, the batch J of the last 10 iterations, parameters, splits, iterations and wall "
+        "time; learning curves, final partitions and evaluated J per seed. A record that cannot be read is named "
+        "and left out. Compare chosen runs: gaps report runs/a.mcap other/b.mcap --out cmp/",
     )
-    rep.add_argument("dir", metavar="DIR")
+    rep.add_argument("inputs", nargs="+", metavar="RECORD_OR_DIR", help="records (.mcap) and folders of records")
+    rep.add_argument("--out", metavar="DIR", help="where the report goes (created if missing; default: the folder "
+                     "when one folder is given, else a new folder beside the first input, report-<its name>"
+                     "[-and-N-more])")
     rep.add_argument("--paper", action="store_true", help="put the paper's Table 1 value and d beside each row")
     _add_reproduce_parser(sub)
     _add_replay_parser(sub)
@@ -270,8 +309,9 @@ def _add_replay_parser(sub) -> None:
                        help="the converged policy of epoch E (the one that acted when its expansion was decided; "
                        "the final policy for the last epoch)")
 
-    p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
-                "whether the file was cut short or is damaged (then exit 1: a complete file's CRCs are checked)")
+    p = command("info", "env, algorithm, seed, iterations, epochs, expansions, the batch J (last 10) and the "
+                "evaluated J (recorded evaluation, 95 percent CI), parameters, whether the file is complete, cut "
+                "short, being written or damaged (then exit 1: a complete file's CRCs are checked), the platform")
     p.add_argument("run", metavar="RUN.mcap")
     p = command("searches", "one line per recorded split search: index (the N of whatif --search N), iteration, epoch, "
                 "region, axis, candidates, tested, valid, chosen threshold, its Rayleigh p, the smallest p")
@@ -348,8 +388,9 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--color-by", default="norm", metavar="C",
                    help="what fills a region of a 2-D partition: 'norm' (|action mean|, the default) or an action "
                    "component index")
-    p = command("export", "one row per iteration (iteration, epoch, J, J_stderr, grad_norm, convergence_statistic, "
-                "regions, parameters, step_size, split) to a CSV or Parquet file, for pandas & co")
+    p = command("export", f"one row per iteration ({', '.join(RUN_COLUMNS + SERIES_COLUMNS)}: the columns in the "
+                "file's order; run, env, algo, seed name the record) to a CSV or Parquet file, for pandas & co; needs "
+                "pandas (and pyarrow for Parquet): pip install 'gaps-toolkit[analysis]'")
     p.add_argument("run", metavar="RUN.mcap")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--csv", metavar="FILE", help="write CSV")
@@ -639,8 +680,7 @@ def _sweep(args: argparse.Namespace) -> int:
         envs, algos = parse_list(args.env, "env"), parse_list(args.algo, "algo")
         seeds = parse_seeds(args.seeds)
         out = parse_out(args.out)
-        settings = {f.name: getattr(args, f.name) for f in fields(Config) if f.name not in ("env", "algo", "seed")}
-        specs = plan(envs, algos, seeds, settings, out)
+        specs = plan(envs, algos, seeds, _settings(args), out)
         options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
         result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
                        options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
@@ -659,13 +699,13 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _report(args: argparse.Namespace) -> int:
     try:
-        result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
+        result = report(args.inputs, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]), out=args.out)
     except ReportError as e:
         print(f"gaps report: error: {shown(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. a file where the figures folder goes, a read-only folder, a full disk
-        print(f"gaps report: error: cannot write {shown(e.filename or args.dir)}: {shown(e.strerror or e)}; "
-              "the report's files are as they were", file=sys.stderr)
+        print(f"gaps report: error: cannot write {shown(e.filename or args.out or args.inputs[0])}: "
+              f"{shown(e.strerror or e)}; the report's files are as they were", file=sys.stderr)
         return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
         print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
@@ -673,13 +713,20 @@ def _report(args: argparse.Namespace) -> int:
         print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}", file=sys.stderr)
     cut = sum(row["cut_runs"] for row in result.rows)
     if cut:
-        print(f"gaps report: {cut} runs cut short or interrupted are left out of the rows' numbers (listed in the "
-              "report; continue them with gaps resume or the same gaps sweep)", file=sys.stderr)
-    folder = Path(args.dir)
-    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {shown(folder / 'report.md')}, "
-          f"{shown(folder / 'report.csv')}, {shown(folder / 'report.json')}, {len(result.figures)} figures in "
-          f"{shown(folder / 'figures')}")
+        print(f"gaps report: {cut} run{'s' if cut != 1 else ''} cut short or interrupted {'are' if cut != 1 else 'is'} "
+              "left out of the rows' numbers (listed in the report; continue them with gaps resume or the same gaps "
+              "sweep)", file=sys.stderr)
+    folder = result.folder
+    n, rows = len(result.runs), len(result.rows)
+    print(f"gaps report: {n} record{'s' if n != 1 else ''}, {rows} row{'s' if rows != 1 else ''}: "
+          f"{shown(folder / 'report.md')}, {shown(folder / 'report.csv')}, {shown(folder / 'report.json')}, "
+          f"{len(result.figures)} figures in {shown(folder / 'figures')}")
     return 0
+
+
+def _settings(args: argparse.Namespace) -> dict:
+    """The gaps train settings of a sweep's every run, as given (None: each environment's preset)."""
+    return {f.name: getattr(args, f.name) for f in fields(Config) if f.name not in ("env", "algo", "seed")}
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -688,9 +735,16 @@ def _reproduce(args: argparse.Namespace) -> int:
         envs = parse_list(args.envs, "envs")
         unknown = [e for e in envs if e not in TABLE1_ENVS]
         if unknown:
-            raise SweepError(f"--envs: {', '.join(unknown)} not in Table 1 ({', '.join(TABLE1_ENVS)})")
+            raise SweepError(f"--envs: {', '.join(unknown)} not in Table 1{did_you_mean(unknown[0], TABLE1_ENVS)} "
+                             f"({', '.join(TABLE1_ENVS)})")
         out = parse_out(args.out)
-        specs = plan(envs, ["gaps", "gpomdp"], parse_seeds(args.seeds), {}, out)
+        settings = _settings(args)
+        specs = plan(envs, ["gaps", "gpomdp"], parse_seeds(args.seeds), settings, out)
+        changed = [f"--{f.name.replace('_', '-')} {settings[f.name]}" for f in fields(Config)
+                   if f.name in settings and settings[f.name] != f.default]
+        if changed and not args.quiet:
+            print(f"gaps reproduce: note: {' '.join(changed)}: not the paper's settings, so the report's rows are not "
+                  "its Table 1 (a smoke run of the pipeline)", file=sys.stderr)
         options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
         result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
                        options=options, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
@@ -703,7 +757,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         return 130
     for r in result.failed:
         print(f"  failed: {r.spec.path.name}: {r.error}", file=sys.stderr)
-    args.dir, args.paper = str(out), True
+    args.inputs, args.out, args.paper = [str(out)], None, True
     code = _report(args)
     return code if not result.failed else 1
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from recorders.mcap_reader import MAGIC, RecordingError, check_integrity
-from recorders.output import OutputFile
+from recorders.output import OutputFile, held_by_a_writer
 from recorders.platform_info import as_json as platform_json
 from recorders.platform_info import compare as compare_platforms
 from recorders.platform_info import describe as describe_platform
@@ -25,7 +25,7 @@ from .diff import diff
 from .evaluation import evaluate
 from .recheck import recheck
 from .rounding import ULP_BOUND
-from .run import open_run
+from .run import MissingPackage, open_run, require
 from .truth import truth
 from .whatif import plot_whatif, whatif
 
@@ -57,13 +57,18 @@ def policy_json(run, iteration: int) -> dict:
 
 def info_dict(run) -> dict:
     c = run.config
+    ev = run.evaluation
     return {
         "path": str(run.path), "env": c.env, "algo": c.algo, "seed": c.seed, "iterations": run.n_iterations,
         "iterations_configured": c.iterations, "epochs": len(run.epochs), "expansions_at": run.expansions,
-        "final_J": _finite_or_none(run.final_J),
+        "batch_J_last10": _finite_or_none(run.batch_J(10)),
+        "evaluation": None if ev is None else {"mean": ev.J, "ci_low": ev.ci95_low, "ci_high": ev.ci95_high,
+                                              "episodes": ev.episodes, "stderr": ev.J_stderr,
+                                              "after_iterations": ev.iterations},
         "parameters": int(run.params_at(run.n_iterations).size) if run.n_iterations else int(run.started.initial_params.size),
         "searches": len(run.searches),
         "complete": run.complete, "cut_short": not run.complete, "problem": run.problem,
+        "being_written": held_by_a_writer(run.path),
         "finished": run.finished.reason if run.finished else None,
         "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
         "git_commit": run.metadata.get("gaps.run", {}).get("git_commit", ""),
@@ -87,6 +92,17 @@ def _print_json(obj) -> None:
     print(json.dumps(_no_nan(obj), indent=2, allow_nan=False))  # NaN/inf become null
 
 
+def format_J(x: float | None, like: float | None = None) -> str:
+    """A return to 4 significant digits, in fixed point (-29.07, 331.5, 12346); `like`: with the
+    decimals of that value (a CI's bounds as its mean)."""
+    if x is None or not math.isfinite(x):
+        return "n/a"
+    ref = abs(like if like is not None and math.isfinite(like) else x)
+    if ref < 1e-3:
+        return f"{x:.4g}"
+    return f"{x:.{max(0, 3 - math.floor(math.log10(ref)))}f}"
+
+
 def cmd_info(args) -> int:
     try:
         with open_run(args.run) as run:
@@ -101,9 +117,15 @@ def cmd_info(args) -> int:
     print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
     print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
           f"expansions at iterations: {d['expansions_at']}")
-    print(f"  final J: {d['final_J']}   parameters: {d['parameters']}   split searches: {d['searches']} "
+    ev = d["evaluation"]
+    evaluated = (f"evaluated J ({ev['episodes']} episodes, 95% CI): {format_J(ev['mean'])} "
+                 f"[{format_J(ev['ci_low'], ev['mean'])}, {format_J(ev['ci_high'], ev['mean'])}]" if ev is not None
+                 else f"evaluated J: not recorded (gaps replay evaluate {d['path']} computes it)")
+    print(f"  batch J (last {min(10, d['iterations'])}): {format_J(d['batch_J_last10'])}   {evaluated}")
+    print(f"  parameters: {d['parameters']}   split searches: {d['searches']} "
           f"(list them: gaps replay searches {d['path']})")
-    state = f"DAMAGED: {d['damage']}" if d["damage"] else ("complete" if d["complete"] else f"CUT SHORT: {d['problem']}")
+    state = f"DAMAGED: {d['damage']}" if d["damage"] else ("complete" if d["complete"] else (
+        f"being written (iteration {d['iterations']} so far)" if d["being_written"] else f"CUT SHORT: {d['problem']}"))
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
     if run.platform:
         print(f"  platform: {platform_summary(run.platform)}")
@@ -269,11 +291,24 @@ def cmd_whatif(args) -> int:
         print(f"  {name:10s} {s['candidates']:10d} {s['valid']:6d} {at:>12s} {stat:>16s}")
     if d["same_candidates"]:
         print(f"  candidates whose validity flips: {d['flipped_candidates'] or 'none'}")
-    print(f"  decision flips: {'yes' if d['decision_flips'] else 'no'}; "
-          f"threshold moves: {'yes' if d['threshold_moves'] else 'no'}")
+    print(f"  {decision_sentence(d)}")
     if args.plot:
         print(f"  plot: {args.plot}")
     return 0
+
+
+def decision_sentence(d: dict) -> str:
+    """What the what-if would decide, against the recorded decision, in words."""
+    recorded, what_if = d["recorded"]["chosen_threshold"], d["what_if"]["chosen_threshold"]
+    if recorded is not None and what_if is None:
+        return "decision flips: yes: no split would be made"
+    if recorded is None and what_if is not None:
+        return f"decision flips: yes: a split would be made at {what_if:.6g}"
+    if recorded is None:
+        return "decision flips: no: no split either way"
+    if d["threshold_moves"]:
+        return f"decision flips: no (a split either way); threshold moves: {recorded:.6g} -> {what_if:.6g}"
+    return f"decision flips: no; threshold moves: no (the same split, at {recorded:.6g})"
 
 
 def cmd_calibrate(args) -> int:
@@ -327,7 +362,7 @@ def cmd_truth(args) -> int:
               f"recorded valid {valid}; {chosen}")
         print(f"  {s.episodes} episodes, seed {s.seed}, spawn key {s.seed_spawn_key}; improvement with {s.step}")
     t = d["confusion"]
-    print(f"{d['path']}: {d['searches']} searches, {d['candidates']} candidates")
+    print(f"{d['path']}: {_count(d['searches'], 'search', 'searches')}, {_count(d['candidates'], 'candidate')}")
     print(f"  {'':10s} {'opposite':>9s} {'not':>6s} {'undetermined':>13s}")
     for v in ("valid", "invalid"):
         print(f"  {v:10s} {t[v]['yes']:9d} {t[v]['no']:6d} {t[v]['undetermined']:13d}")
@@ -369,6 +404,9 @@ def refuse_a_record(target: Path, what: str) -> None:
 
 
 def cmd_export(args) -> int:
+    require("pandas", "gaps replay export")  # (one line now, before anything is read or written)
+    if args.parquet:
+        require("pyarrow", "--parquet", "; or write CSV: --csv FILE")
     target = Path(args.csv or args.parquet)
     refuse_a_record(target, "a table")
     output = OutputFile.create(target, force=args.force)  # (refuses a folder, an existing file without --force)
@@ -459,7 +497,7 @@ def run_command(args) -> int:
         return COMMANDS[args.replay_command](args)
     except BrokenPipeError:
         raise  # the reader of our output went away: replay.cli exits quietly
-    except (RecordingError, FileExistsError) as e:
+    except (RecordingError, FileExistsError, MissingPackage) as e:
         print(f"gaps replay: error: {e}", file=sys.stderr)
     except OSError as e:
         where = f"{e.filename}: " if e.filename else ""

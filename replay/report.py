@@ -1,7 +1,9 @@
 """A report of many runs computed only from their records: no training, no simulation.
 
-`report(folder)` reads every `*.mcap` under `folder` (but hidden ones) and writes `report.md`, `report.csv`,
-`report.json` and `figures/*.png` there. Per (env, algo): the number of seeds; the final J as
+`report(inputs)` reads the records that `inputs` names -- files and folders in any mix, a folder
+standing for every `*.mcap` under it (but hidden ones) -- and writes `report.md`, `report.csv`,
+`report.json` and `figures/*.png` into `out`: by default the folder when `inputs` is one folder,
+else a new folder beside the first input (`default_out`). Per (env, algo): the number of seeds; the evaluated J as
 the mean over seeds of each run's **recorded evaluation** (`/run/evaluation`: the final policy on
 fresh episodes) with a 95% t-interval over seeds; the same for the batch-mean J of the last 10
 iterations; parameters, splits, iterations and wall time per run; on LQR the exact J of the best
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 import os
@@ -31,6 +34,7 @@ from gaps.lqr_exact import NotComputable, best_linear_policy
 from recorders.mcap_reader import RecordingError
 from recorders.output import OutputFile
 
+from .many import NOT_SETTINGS, NoRecords, as_inputs, display_name, display_root, find_records, settings_labels
 from .run import open_run
 
 LAST = 10  # the batch-mean J of the last LAST iterations
@@ -55,6 +59,11 @@ PAPER_TABLE1 = {
 STATE_RANGES_1D = {"lqr1d": (-5.0, 5.0), "minigolf": (0.0, 20.0)}  # where the start states are drawn
 ENV_ORDER = ("lqr1d", "lqr2d", "minigolf", "swimmer", "halfcheetah", "ant")
 ALGO_COLORS = {"gaps": "tab:red", "gpomdp": "tab:blue"}
+MIN_SEEDS_FOR_BAND = 3  # a t-interval over 2 seeds (1 degree of freedom) reaches 9 sd either side: their curves instead
+LEGEND_ENTRIES = 12  # at most this many entries in a figure's legend; the rest are counted in one more
+SEEDS_DRAWN_APART = 10  # up to this many seeds: one coloured line (or panel) each; more: drawn together
+PANELS = 20  # at most this many 2-D partitions, one panel each (the lowest seeds)
+LABELLED_COLUMNS = 24  # up to this many rows of one env in the final-J figure: a labelled column each; more: numbered
 CSV_COLUMNS = (
     "env", "algo", "settings", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
     "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
@@ -150,7 +159,7 @@ def exact_best_linear(env: str, config: dict) -> float | None:
 
 @dataclass
 class Report:
-    folder: Path
+    folder: Path  # where the report is written
     runs: list[RunRecord]
     rows: list[dict]
     unreadable: list[tuple[str, str]]  # (path, why)
@@ -158,13 +167,29 @@ class Report:
     figures: list[str]
     paper: bool
     duplicates: list[tuple[str, str]] = field(default_factory=list)  # (path, the record kept of that run)
+    inputs: list[Path] = field(default_factory=list)  # the files and folders asked for
+
+    def name(self, path: str) -> str:
+        """A record as the report shows it: relative to the folder asked for (or to the one that
+        holds every input), so that a record in a subfolder keeps its folder."""
+        return display_name(path, display_root(self.inputs or [self.folder]))
 
 
-def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
+def default_out(inputs: list[Path]) -> Path:
+    """One folder: that folder. Anything else: a folder beside the first input, named after it
+    (`report-a`, `report-a-and-2-more`), so that a comparison of chosen runs never replaces the
+    report of the folder they are in."""
+    if len(inputs) == 1 and inputs[0].is_dir():
+        return inputs[0]
+    first = inputs[0]
+    stem = first.stem if first.suffix == ".mcap" else first.name
+    more = f"-and-{len(inputs) - 1}-more" if len(inputs) > 1 else ""
+    return first.parent / f"report-{stem or 'runs'}{more}"
+
+
+def collect(inputs: list[Path]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
     runs, unreadable = [], []
-    for path in sorted(folder.rglob("*.mcap")):
-        if any(part.startswith(".") for part in path.relative_to(folder).parts):
-            continue  # hidden: e.g. a sweep's size probe (.estimate-ENV-ALGO.mcap) left by kill -9
+    for path in find_records(inputs):  # (hidden files under a folder are left out: e.g. a sweep's size probe)
         try:
             runs.append(read_run(path))
         except (RecordingError, ValueError, IndexError, OSError) as e:
@@ -174,8 +199,8 @@ def collect(folder: Path) -> tuple[list[RunRecord], list[tuple[str, str]]]:
 
 def settings_of(r: RunRecord) -> dict:
     """What decides a run's training but its seed (`threads` does not; `eval_episodes` only how
-    precisely its final J is measured, and a row lists those): runs that differ only there are one row."""
-    return {k: v for k, v in r.config.items() if k not in ("seed", "threads", "eval_episodes")}
+    precisely its evaluated J is measured, and a row lists those): runs that differ only there are one row."""
+    return {k: v for k, v in r.config.items() if k not in NOT_SETTINGS}
 
 
 def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
@@ -193,10 +218,6 @@ def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, st
     return [r for r in runs if id(r) in ids], sorted(duplicates)
 
 
-def _shown(value) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
-
-
 def is_cut(r: RunRecord) -> bool:
     """A run that did not reach its end: cut short, interrupted, or stopped by an error. (A run
     that diverged did end: divergence is a result of its settings.)"""
@@ -211,12 +232,8 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
     groups: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
     for r in runs:
         groups[(r.env, r.algo, json.dumps(settings_of(r), sort_keys=True))].append(r)
-    labels = {}  # the settings that differ between the rows of one (env, algo)
-    for env, algo in {(e, a) for e, a, _ in groups}:
-        variants = [json.loads(k) for e, a, k in groups if (e, a) == (env, algo)]
-        differ = sorted(k for k in set().union(*variants) if any(v.get(k) != variants[0].get(k) for v in variants))
-        for v in variants:
-            labels[(env, algo, json.dumps(v, sort_keys=True))] = ", ".join(f"{k}={_shown(v.get(k))}" for k in differ)
+    keys = list(groups)  # labels: the settings that differ between the rows of one (env, algo)
+    labels = dict(zip(keys, settings_labels([json.loads(k) for _, _, k in keys])))
     order = {e: i for i, e in enumerate(ENV_ORDER)}
     rows = []
     for key, every in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
@@ -247,30 +264,38 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
     return rows
 
 
-def report(folder: str | os.PathLike, paper: bool = False, command_line: str = "") -> Report:
-    """Read every record under `folder` and write the report files there. Raises ReportError
-    when there is nothing to report (no readable record)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ReportError(f"{folder} is not a directory")
-    runs, unreadable = collect(folder)
+def report(inputs, paper: bool = False, command_line: str = "", out: str | os.PathLike | None = None) -> Report:
+    """Read the records `inputs` names (a file or folder, or a list of them in any mix) and write
+    the report files into `out` (created if missing; default: `default_out`). Raises ReportError
+    when there is nothing to report (no readable record) or `out` cannot be a folder."""
+    inputs = as_inputs(inputs)
+    if not inputs:
+        raise ReportError("nothing to report: give record files or folders")
+    try:
+        runs, unreadable = collect(inputs)
+    except NoRecords as e:
+        raise ReportError(str(e)) from None
     runs, duplicates = distinct(runs)
     if not runs:
         why = f"; unreadable: {unreadable[0][0]}: {unreadable[0][1]}" if unreadable else ""
-        raise ReportError(f"no readable GAPS record (*.mcap) under {folder}{why}")
+        where = f"under {inputs[0]}" if len(inputs) == 1 and inputs[0].is_dir() else "in " + ", ".join(map(str, inputs))
+        raise ReportError(f"no readable GAPS record (*.mcap) {where}{why}")
+    folder = Path(out) if out is not None else default_out(inputs)
+    if folder.exists() and not folder.is_dir():
+        raise ReportError(f"--out {folder} is not a folder")
     rows = summarize(runs, paper)
     incomplete = [r.path for r in runs if not (r.complete and r.finished == "iterations"
                                                  and r.iterations == r.iterations_configured)]
     figures_folder = _figures_folder(folder)
     images = draw_figures(runs, rows, paper)
     figures = [str(Path("figures") / name) for name in images]
-    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates)
+    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates, inputs)
     # Everything is made before anything is written; then every file is written beside its
     # place and all are renamed into place together (a link there is replaced, never followed).
     files = {folder / "report.md": markdown(result, command_line).encode(),
              folder / "report.csv": _csv_text(rows).encode(),
              folder / "report.json": _json_text(result, command_line).encode()}
-    figures_folder.mkdir(exist_ok=True)
+    figures_folder.mkdir(parents=True, exist_ok=True)  # (and `folder`, when it is new)
     files.update({figures_folder / name: png for name, png in images.items()})
     write_together(files)
     _remove_stale_figures(figures_folder, set(images))
@@ -370,19 +395,20 @@ def _interval(low, high) -> str:
 
 
 def markdown(r: Report, command_line: str) -> str:
-    lines = [f"# Report: {shown(r.folder)}", ""]
+    title = ", ".join(map(str, r.inputs[:4])) + (f" and {len(r.inputs) - 4} more" if len(r.inputs) > 4 else "")
+    lines = [f"# Report: {shown(title or r.folder)}", ""]
     if command_line:
         lines += [f"Made by `{shown(command_line)}` from the records alone (no training, no simulation).", ""]
     lines += [
-        f"Final J: mean over seeds of each run's recorded evaluation (`/run/evaluation`: the final policy on fresh "
-        f"episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed). Batch J: the mean "
+        f"Evaluated J: mean over seeds of each run's recorded evaluation (`/run/evaluation`: the final policy on "
+        f"fresh episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed). Batch J: the mean "
         f"over seeds of the batch-mean return of each run's last {LAST} iterations. d: parameters of the final "
         f"policy (mean, min-max over seeds). Runs cut short (or interrupted) are left out of a row's numbers "
         f"and counted beside its seeds.", "",
     ]
     with_settings = any(row["settings"] for row in r.rows)
     head = "| env | algo |" + (" settings |" if with_settings else "") + \
-        " seeds | final J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
+        " seeds | evaluated J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
     sep = "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if with_settings else "")
     if r.paper:
         head += " paper J | paper 95% CI | paper d |"
@@ -409,12 +435,12 @@ def markdown(r: Report, command_line: str) -> str:
         lines.append(line)
     if r.paper:
         lines += ["", f"Paper values: {PAPER_SOURCE}."]
-    lines += ["", "## Runs", "", "| record | seed | final J (episodes) | batch J | d | splits at | iterations | wall time |",
+    lines += ["", "## Runs", "", "| record | seed | evaluated J ± 95% (episodes) | batch J (last 10) | d | splits at | iterations | wall time |",
               "|---|---|---|---|---|---|---|---|"]
     for x in sorted(r.runs, key=lambda x: (x.env, x.algo, x.seed)):
         ev = f"{_fmt(x.final_J)} ± {_fmt(1.96 * x.final_J_stderr, 2)} ({x.eval_episodes})" if x.final_J is not None else "—"
         at = ", ".join(map(str, x.split_iterations[:12])) + (" …" if len(x.split_iterations) > 12 else "")
-        lines.append(f"| {_cell(Path(x.path).name)} | {x.seed} | {ev} | {_fmt(x.J_last10)} | {x.params} | {at or '—'} | "
+        lines.append(f"| {_cell(r.name(x.path))} | {x.seed} | {ev} | {_fmt(x.J_last10)} | {x.params} | {at or '—'} | "
                      f"{x.iterations}/{x.iterations_configured} | {_duration(x.wall_time_s)} |")
     if r.figures:
         lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in r.figures]
@@ -429,7 +455,7 @@ def markdown(r: Report, command_line: str) -> str:
         notes.append(f"- **Incomplete run** (cut short or not finished; {what}): `{shown(path)}`")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
     for path in missing_eval:
-        notes.append(f"- No recorded evaluation (the final J is missing from the table for it): `{shown(path)}`")
+        notes.append(f"- No recorded evaluation (the evaluated J is missing from the table for it): `{shown(path)}`")
     if notes:
         lines += ["", "## Notes", ""] + notes
     commits = sorted({(x.git_commit or "unknown") for x in r.runs})
@@ -467,7 +493,8 @@ def draw_figures(runs: list[RunRecord], rows: list[dict], paper: bool) -> dict[s
         by_env[r.env].append(r)
     for env, group in sorted(by_env.items(), key=lambda kv: ENV_ORDER.index(kv[0]) if kv[0] in ENV_ORDER else 99):
         _learning_curves(plt, out, env, group, rows)
-        _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy and not is_cut(r)])
+        variants = {path: row["settings"] for row in rows if row["env"] == env for path in row["records"]}
+        _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy and not is_cut(r)], variants)
     _final_J_dots(plt, out, rows, runs, paper)
     return out
 
@@ -492,8 +519,12 @@ def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: lis
     from scipy.stats import t  # noqa: PLC0415
 
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
-    styles = defaultdict(lambda: iter(("-", "--", "-.", ":") * 8))  # rows of one algo: other settings
-    for row in (row for row in rows if row["env"] == env):
+    styles = defaultdict(lambda: itertools.cycle(("-", "--", "-.", ":")))  # rows of one algo: other settings
+    of_env = [row for row in rows if row["env"] == env]
+    # Rows of one algorithm with other settings (a comparison) get colours of their own.
+    by_row = len({row["algo"] for row in of_env}) < len(of_env) <= LEGEND_ENTRIES
+    palette = itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])
+    for n_row, row in enumerate(of_env):
         algo, runs = row["algo"], _row_runs(row, group)
         if not runs:  # (every run of the row was cut)
             continue
@@ -503,34 +534,47 @@ def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: lis
             curves[i, :len(r.curve)] = r.curve
         count = np.sum(~np.isnan(curves), axis=0)
         mean = np.nanmean(curves, axis=0)
-        colour = ALGO_COLORS.get(algo, None)
+        colour = next(palette) if by_row else ALGO_COLORS.get(algo, None)
         x = np.arange(length)
         c = runs[0].config
         step = f"{c['optimizer']} {c['step_size']:g}"
         settings = f", {row['settings']}" if row["settings"] else ""
-        ax.plot(x, mean, color=colour, lw=1.4, ls=next(styles[algo]),
-                label=f"{algo} ({len(runs)} seeds; {step}{settings})")
-        if len(runs) > 1:
+        seeds = f"{len(runs)} seed{'s' if len(runs) != 1 else ''}"
+        label = f"{algo} ({seeds}; {step}{settings})" if n_row < LEGEND_ENTRIES else None
+        ax.plot(x, mean, color=colour, lw=1.4, ls=next(styles[algo]), label=label)
+        if len(runs) >= MIN_SEEDS_FOR_BAND:  # the band only where 3 or more seeds have the iteration
             with np.errstate(invalid="ignore", divide="ignore"):
                 sd = np.nanstd(curves, axis=0, ddof=1)
-                half = np.where(count > 1, t.ppf(0.975, np.maximum(count - 1, 1)) * sd / np.sqrt(count), np.nan)
+                ok = count >= MIN_SEEDS_FOR_BAND
+                half = np.where(ok, t.ppf(0.975, np.maximum(count - 1, 1)) * sd / np.sqrt(np.maximum(count, 1)), np.nan)
             ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, lw=0)
-        for r in runs:  # expansions: a tick per split of every seed
-            for k in r.split_iterations:
-                ax.axvline(k, color=colour, alpha=0.25, lw=0.6, ls=":")
-    for best in sorted({row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None}):
-        ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")  # (one per sigma, H, gamma)
+        elif len(runs) > 1 and len(of_env) <= LEGEND_ENTRIES:
+            for curve in curves:
+                ax.plot(x, curve, color=colour, lw=0.7, alpha=0.5)
+        for k in sorted({k for r in runs for k in r.split_iterations}):  # expansions: where any seed split
+            ax.axvline(k, color=colour, alpha=0.25, lw=0.6, ls=":")
+    if len(of_env) > LEGEND_ENTRIES:
+        ax.plot([], [], " ", label=f"... and {len(of_env) - LEGEND_ENTRIES} more rows (report.md)")
+    bests = sorted({row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None})
+    if len(bests) <= 3:  # (one per sigma, H, gamma)
+        for best in bests:
+            ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")
+    else:
+        ax.axhspan(bests[0], bests[-1], color="k", alpha=0.08, lw=0,
+                   label=f"exact best linear J*: {bests[0]:.4g} to {bests[-1]:.4g} ({len(bests)} settings)")
     ax.set_xlabel("iteration")
     ax.set_ylabel("J: batch-mean discounted return")
-    ax.set_title(f"{env}: learning curves, mean and 95% band over seeds ({_settings_line(group[0])}); "
-                 "dotted: expansions", fontsize=9)
+    ax.set_title(f"{env}: learning curves ({_settings_line(group[0])}), mean and 95% band over seeds\n"
+                 f"(fewer than {MIN_SEEDS_FOR_BAND} seeds: each seed's own curve); dotted: expansions", fontsize=9)
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
     _save(fig, out, f"learning-{env}.png")
     plt.close(fig)
 
 
-def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord]) -> None:
+def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord], variants: dict[str, str]) -> None:
+    """The final GAPS policies of `runs`; runs of other settings (`variants`: path -> the row's
+    settings label) are told apart by colour (1-D) or named in their panel (2-D)."""
     if not runs:
         return
     dims = len(runs[0].policy["low"][0])
@@ -543,6 +587,11 @@ def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord]) -> None:
         if lo is None:
             cuts = [v for r in runs for v in np.asarray(r.policy["high"], dtype=float)[:, 0] if math.isfinite(v)]
             lo, hi = (min(cuts) - 1.0, max(cuts) + 1.0) if cuts else (-1.0, 1.0)
+        labels = sorted({variants.get(r.path, "") for r in runs})
+        # One variant and few seeds: a coloured line per seed. Else a colour per variant, its seeds'
+        # lines together (faint when many), one legend entry each.
+        apart = len(runs) <= SEEDS_DRAWN_APART and len(labels) == 1
+        together: dict[str, list[np.ndarray]] = defaultdict(list)
         for r in runs:
             low, high, theta = (np.asarray(r.policy[k], dtype=float) for k in ("low", "high", "theta"))
             order = np.argsort(np.clip(low[:, 0], lo, hi))
@@ -551,13 +600,33 @@ def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord]) -> None:
                 a, b = max(low[m, 0], lo), min(high[m, 0], hi)
                 xs += [a, b]
                 ys += [theta[m, 0], theta[m, 0]]
-            ax.plot(xs, ys, lw=1.2, label=f"seed {r.seed} ({len(theta)} regions)")
+            n = len(theta)
+            if apart:
+                ax.plot(xs, ys, lw=1.2, label=f"seed {r.seed} ({n} region{'s' if n != 1 else ''})")
+            else:
+                together[variants.get(r.path, "")].append(np.column_stack([xs, ys]))
+        if together:
+            from matplotlib.collections import LineCollection  # noqa: PLC0415
+
+            colours = itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"]) if len(labels) > 1 \
+                else itertools.repeat(ALGO_COLORS["gaps"])
+            for i, (label, lines) in enumerate(sorted(together.items())):
+                colour = next(colours)
+                ax.add_collection(LineCollection(lines, lw=0.8, color=colour, alpha=max(0.03, min(0.8, 5 / len(lines)))))
+                seeds = f"{len(lines)} seeds, one faint line each" if len(lines) > 1 else "1 seed"
+                if i < LEGEND_ENTRIES:
+                    ax.plot([], [], lw=0.8, color=colour, label=f"{label}: {seeds}" if label else seeds)
+            if len(together) > LEGEND_ENTRIES:
+                ax.plot([], [], " ", label=f"... and {len(together) - LEGEND_ENTRIES} more rows (report.md)")
+            ax.autoscale_view()
         ax.set_xlabel("state s")
         ax.set_ylabel("mean action of the region")
-        ax.set_title(f"{env}: final GAPS policies (piecewise constant), one line per seed", fontsize=9)
-        ax.legend(fontsize=7, ncol=2)
+        ax.set_title(f"{env}: final GAPS policies (piecewise constant), one line per seed"
+                     + ("; colour: the row's settings" if len(labels) > 1 else ""), fontsize=9)
+        ax.legend(fontsize=7, ncol=2 if apart else 1, loc="best" if apart else "upper right")
         ax.grid(alpha=0.3)
     else:
+        seeds_total, runs = len(runs), runs[:PANELS]
         cols = min(len(runs), 5)
         rows = math.ceil(len(runs) / cols)
         fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.0 * rows + 0.6), squeeze=False,
@@ -573,14 +642,18 @@ def _final_partitions(plt, out: dict, env: str, runs: list[RunRecord]) -> None:
                                            facecolor=cmap(norm[m] / vmax), edgecolor="k", lw=0.5))
             ax.set_xlim(-bound, bound)
             ax.set_ylim(-bound, bound)
-            ax.set_title(f"seed {r.seed}: {len(low)} regions", fontsize=8)
+            variant = variants.get(r.path, "")
+            ax.set_title(f"seed {r.seed}: {len(low)} region{'s' if len(low) != 1 else ''}"
+                         + (f"\n{variant}" if len(set(variants.values())) > 1 else ""), fontsize=8)
             ax.set_xlabel("s[0]", fontsize=8)
             ax.set_ylabel("s[1]", fontsize=8)
         for ax in list(axes.flat)[len(runs):]:
             ax.axis("off")
         mappable = plt.cm.ScalarMappable(norm=plt.Normalize(0, vmax), cmap=cmap)
         fig.colorbar(mappable, ax=axes, label="|mean action| of the region", shrink=0.8)
-        fig.suptitle(f"{env}: final GAPS partitions (clipped to [-5, 5]^2)", fontsize=9)
+        fig.suptitle(f"{env}: final GAPS partitions (clipped to [-5, 5]^2)"
+                     + (f"; the {len(runs)} lowest of {seeds_total} seeds" if seeds_total > len(runs) else ""),
+                     fontsize=9)
     _save(fig, out, f"partitions-{env}.png")
     plt.close(fig)
 
@@ -589,8 +662,9 @@ def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper
     envs = [e for e in ENV_ORDER if any(r["env"] == e for r in rows)] + sorted(
         {r["env"] for r in rows} - set(ENV_ORDER))
     widths = [max(2, sum(row["env"] == env for row in rows)) for env in envs]  # one column per row
-    fig, axes = plt.subplots(1, len(envs), figsize=(1.3 * sum(widths) + 0.5, 3.8), squeeze=False,
-                             constrained_layout=True, gridspec_kw={"width_ratios": widths})
+    inches = [1.3 * w if w <= LABELLED_COLUMNS else 16.0 for w in widths]  # (many: numbered, packed)
+    fig, axes = plt.subplots(1, len(envs), figsize=(sum(inches) + 0.5, 3.8), squeeze=False,
+                             constrained_layout=True, gridspec_kw={"width_ratios": inches})
     for ax, env in zip(axes.flat, envs):
         of_env = [row for row in rows if row["env"] == env]
         for i, row in enumerate(of_env):
@@ -603,12 +677,16 @@ def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper
             if paper and row.get("paper_J") is not None:
                 ax.scatter([i + 0.3], [row["paper_J"]], marker="*", color="gray", s=60, zorder=3,
                            label="paper" if i == 0 else None)
-        ax.set_xticks(range(len(of_env)), [row["algo"] + "".join(f"\n{x}" for x in row["settings"].split(", ") if x)
-                                           for row in of_env], fontsize=7 if any(row["settings"] for row in of_env) else None)
+        if len(of_env) <= LABELLED_COLUMNS:
+            ax.set_xticks(range(len(of_env)), [row["algo"] + "".join(f"\n{x}" for x in row["settings"].split(", ") if x)
+                                               for row in of_env], fontsize=7 if any(row["settings"] for row in of_env) else None)
+        else:  # too many to name: numbered in the order of report.md's table
+            ax.set_xlabel(f"row of {env} in report.md's table (1-{len(of_env)}; red: gaps, blue: gpomdp)", fontsize=8)
+            ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v + 1:.0f}"))
         ax.set_xlim(-0.6, len(of_env) - 0.4)
         ax.set_title(env, fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-    axes.flat[0].set_ylabel("final J (recorded evaluation)")
-    fig.suptitle("final J per seed (dots), mean (bar)" + (", the paper's value (star)" if paper else ""), fontsize=9)
+    axes.flat[0].set_ylabel("evaluated J (final policy, fresh episodes)")
+    fig.suptitle("evaluated J per seed (dots), mean (bar)" + (", the paper's value (star)" if paper else ""), fontsize=9)
     _save(fig, out, "final-J.png")
     plt.close(fig)

@@ -204,6 +204,8 @@ def prepare_resume(
     original is left alone; otherwise it is written beside the original and replaces it on
     `publish()`. Raises ResumeError / RecordingError with one line for the user."""
     source = Path(path)
+    if iterations is not None and iterations < 1:  # (before anything is opened: 0 and -5 were "nothing to do")
+        raise ResumeError(f"--iterations must be >= 1; got {iterations}")
     if not source.is_file():
         raise ResumeError(f"{source}: no such record")
     target = Path(out) if out is not None else source
@@ -256,6 +258,9 @@ def _refuse_finished(source: Path, iterations: int | None) -> None:
     if reason == "diverged":
         raise ResumeError(f"{source}: the run diverged ({finished[0].message}); continuing it would diverge again")
     wanted = iterations if iterations is not None else json.loads(started[0].config_json).get("iterations")
+    if reason == "iterations" and isinstance(wanted, int) and wanted < done:
+        raise ResumeError(f"{source} already holds {done} iterations, more than the {wanted} asked for; a record is "
+                          f"never shortened (gaps train --iterations {wanted} makes a run of that length)")
     if reason == "iterations" and isinstance(wanted, int) and wanted <= done:
         damage = check_integrity(source)
         if damage:

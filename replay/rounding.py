@@ -222,7 +222,8 @@ class RoundingSummary:
 
     def sentence(self, bound: float = ULP_BOUND) -> str:
         """e.g. 'decisions: identical; values: within 3 ulps (max at iteration 20, search 0...rayleigh_p)'."""
-        decisions = "identical" if not self.decisions else f"{self.n_decisions} differ (first: {self.decisions[0].line()})"
+        n = self.n_decisions
+        decisions = "identical" if not self.decisions else f"{n} differ{'s' if n == 1 else ''} (first: {self.decisions[0].line()})"
         worst = self.worst
         if worst is None:
             values = "identical"

@@ -8,9 +8,10 @@ iteration. A file cut short by a crash has no summary; it is read front to back 
 
 from __future__ import annotations
 
+import importlib
 import json
-
 import struct
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,26 @@ from gaps.pooling import WindowBatch
 from recorders import codec
 from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordingError, open_indexed, read_recording
 from recorders.schema import ITERATION_TOPICS, REQUIRED_ITERATION_TOPICS, FormatError, log_time
+
+
+# The per-iteration columns of `Run.series()`, `Run.scalars()` and `gaps replay export`, in order.
+SERIES_COLUMNS = ("iteration", "epoch", "J", "J_stderr", "grad_norm", "convergence_statistic", "step_size", "regions",
+                  "parameters", "split")
+RUN_COLUMNS = ("run", "env", "algo", "seed")  # before them in `scalars()`: which record a row comes from
+ANALYSIS_EXTRA = "pip install 'gaps-toolkit[analysis]'"
+
+
+class MissingPackage(ImportError):
+    """An optional package a call needs is not installed; the message is one line that says how to get it."""
+
+
+def require(module: str, what: str, instead: str = ""):
+    """`import module` for `what`, or MissingPackage saying which extra brings it in."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingPackage(f"{what} needs {module}, which is not installed: {ANALYSIS_EXTRA} (the [analysis] "
+                             f"extra){instead}") from None
 
 
 @dataclass(frozen=True)
@@ -81,14 +102,19 @@ def recompute(started: RunStarted, it: IterationDone, partition: Partition | Non
 
 class Run:
     """A recorded run. Data are properties (`config`, `n_iterations`, `epochs`, `expansions`,
-    `searches`, `J`, `final_J`, `complete`); questions that take an argument or compute are
-    methods (`iteration(k)`, `batch(k)`, `params_at(k)`, `policy_at(...)`, `recompute(k)`)."""
+    `searches`, `J`, `evaluation`, `complete`); questions that take an argument or compute are
+    methods (`iteration(k)`, `batch(k)`, `params_at(k)`, `policy_at(...)`, `recompute(k)`,
+    `batch_J(last=10)`)."""
 
     def __init__(self, path: str | Path) -> None:
+        self._index = None
         try:
             self._open(Path(path))
-        except FormatError as e:
-            raise RecordingError(f"{path}: {e}") from None
+        except BaseException as e:
+            self.close()  # (a record refused after its index was opened left the file open)
+            if isinstance(e, FormatError):
+                raise RecordingError(f"{path}: {e}") from None
+            raise
 
     def _open(self, path: Path) -> None:
         self.path = path
@@ -336,9 +362,10 @@ class Run:
         return self.series()["J"]
 
     def series(self) -> dict[str, np.ndarray]:
-        """Per-iteration scalars, one array each (one pass over the record, cached): iteration,
-        epoch, J, J_stderr, grad_norm, convergence_statistic, regions and parameters (of the
-        policy that collected the batch), step_size, split (an expansion was decided there)."""
+        """Per-iteration scalars, one array each (one pass over the record, cached), in the order
+        of SERIES_COLUMNS: iteration, epoch, J, J_stderr, grad_norm, convergence_statistic,
+        step_size, regions and parameters (of the policy that collected the batch), split (an
+        expansion was decided there)."""
         if getattr(self, "_series", None) is None:
             rows, clock = [], []
             if self._index is None:
@@ -370,10 +397,16 @@ class Run:
         return self._series
 
     def scalars(self):
-        """`series()` as a pandas DataFrame, one row per iteration."""
-        import pandas as pd  # noqa: PLC0415 - only this method needs pandas
-
-        return pd.DataFrame(self.series())
+        """A pandas DataFrame, one row per iteration: `run` (the record's path), `env`, `algo`,
+        `seed`, then `series()` (SERIES_COLUMNS), so that the tables of many runs concatenate
+        (`replay.scalars(paths)` does it). Needs pandas (the [analysis] extra)."""
+        pd = require("pandas", "Run.scalars()", "; run.series() has the same columns as numpy arrays")
+        series = self.series()
+        c = self.config
+        n = len(series["iteration"])
+        columns = {"run": [str(self.path)] * n, "env": [c.env] * n, "algo": [c.algo] * n,
+                   "seed": np.full(n, c.seed, dtype=np.int64)}
+        return pd.DataFrame({**columns, **{name: series[name] for name in SERIES_COLUMNS}})
 
     def wall_time(self) -> float:
         """Seconds spent training, from /run/wall_clock (summed over the processes of a resumed run)."""
@@ -385,8 +418,21 @@ class Run:
             last = elapsed
         return total + last
 
+    def batch_J(self, last: int = 10) -> float:
+        """The batch J of the last `last` iterations: the mean over them of each batch's mean
+        return (what the report calls "batch J (last 10)"; NaN without iterations). The J of
+        the final policy on fresh episodes is `evaluation` (`/run/evaluation`), when recorded."""
+        if last < 1:
+            raise ValueError(f"last must be >= 1; got {last}")
+        J = self.J
+        return float(J[-last:].mean()) if len(J) else float("nan")
+
     @property
     def final_J(self) -> float:
+        """Deprecated: the J of the last batch alone, which the name made easy to mistake for the
+        evaluated J; use `batch_J(last=1)`, `batch_J()` (last 10) or `evaluation.J`."""
+        warnings.warn("Run.final_J is the last batch's mean return, not the evaluated J: use Run.batch_J(last=1), "
+                      "Run.batch_J() (the last 10) or Run.evaluation.J", DeprecationWarning, stacklevel=2)
         if self.finished is not None:
             return self.finished.final_J
         if self.n_iterations == 0:

@@ -738,8 +738,10 @@ class Progress:
         c, s = r.spec.config, r.summary
         if r.status == "done":
             J = _finite(s.get("final_J"))
-            what = (f"J {J:.5g} ({s.get('eval_episodes')} episodes)" if J is not None else "J not evaluated") + \
-                   f", {s.get('params')} parameters, {s.get('splits')} splits, {s.get('wall_time_s') or 0:.1f} s"
+            params, splits = s.get("params"), s.get("splits")
+            what = (f"evaluated J {J:.5g} ({s.get('eval_episodes')} episodes)" if J is not None else "J not evaluated") + \
+                   f", {params} parameter{'s' if params != 1 else ''}, {splits} split{'s' if splits != 1 else ''}, " \
+                   f"{s.get('wall_time_s') or 0:.1f} s"
         elif r.status == "interrupted":
             what = (f"stopped after {s['iterations']} iterations" if s.get("iterations") is not None else "stopped") + \
                    "; run the same sweep again to continue it"
@@ -886,9 +888,9 @@ def _sweep(specs, out, workers, executor, ray_address, options, force, command_l
     if todo:
         sizes = projected_bytes([r.spec for r in todo], remaining, options, out)
         need, free = sum(sizes.values()), shutil.disk_usage(out).free
-        _say(stream, quiet, f"gaps sweep: {len(runs)} runs ({len(runs) - len(todo)} already complete), "
-             f"{executor} executor, {workers} workers; projected record size {_size(need)} "
-             f"({_size(free)} free in {out})")
+        _say(stream, quiet, f"gaps sweep: {len(runs)} run{'s' if len(runs) != 1 else ''} ({len(runs) - len(todo)} "
+             f"already complete), {executor} executor, {workers} worker{'s' if workers != 1 else ''}; projected "
+             f"record size {_size(need)} ({_size(free)} free in {out})")
         if need > 0.95 * free:
             raise SweepError(f"the records would need about {_size(need)} and {out} has {_size(free)} free; "
                              "--record-batches searches keeps the samples only where a split search ran")

@@ -175,7 +175,7 @@ def search_truth(run: Run, index: int, episodes: int = 100_000, seed: int | None
     """Ground truth for recorded search `index` (record order)."""
     searches = run.searches
     if not 0 <= index < len(searches):
-        raise IndexError(f"search {index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
+        raise IndexError(f"search {index} is outside 0..{len(searches) - 1} ({len(searches)} search{'es' if len(searches) != 1 else ''} recorded)")
     if not 2 <= episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be in 2..{MAX_EPISODES}; got {episodes}")
     s = searches[index]

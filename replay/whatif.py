@@ -86,7 +86,7 @@ def whatif(
     searches only those the recorded search pooled); default: the recorded run's."""
     searches = run.searches
     if not 0 <= search_index < len(searches):
-        raise IndexError(f"search {search_index} is outside 0..{len(searches) - 1} ({len(searches)} searches recorded)")
+        raise IndexError(f"search {search_index} is outside 0..{len(searches) - 1} ({len(searches)} search{'es' if len(searches) != 1 else ''} recorded)")
     if sum(x is not None and x is not False for x in (candidates, grid, all_states or None)) > 1:
         raise ValueError("choose at most one of candidates, all_states and grid")
     s = searches[search_index]

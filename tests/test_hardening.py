@@ -367,8 +367,9 @@ def test_two_forced_writers_at_once_one_is_refused(tmp_path):
         running.send_signal(signal.SIGTERM)
         assert running.wait(timeout=60) == 143
     finally:
-        a.kill()
-        b.kill()
+        for p in (a, b):
+            p.kill()
+            p.communicate(timeout=30)  # (and closes its pipes: no ResourceWarning)
     summary_agrees_with_the_file(tmp_path / "y.mcap")
 
 
@@ -493,7 +494,7 @@ def test_after_kill_9_the_view_is_complete_or_rebuilt(tmp_path):
         wait_for_iterations(tmp_path / "k.mcap", 5)
     finally:
         proc.kill()
-        proc.wait(timeout=30)
+        proc.communicate(timeout=30)  # (and closes its pipes: no ResourceWarning)
     rrd, deadline = tmp_path / "k.rrd", time.monotonic() + 60
     while not (rrd.exists() and not list(tmp_path.glob(".*.tmp"))) and time.monotonic() < deadline:
         time.sleep(0.1)  # the writer finishes on its own

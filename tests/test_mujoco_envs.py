@@ -22,9 +22,26 @@ DIMS = {"swimmer": (8, 2), "halfcheetah": (17, 6), "ant": (27, 8)}
 
 
 def gym_env(name: str):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "-v4 is out of date"
-        return gymnasium.make(TASKS[name].gym_id)
+    """gymnasium's task, compiled as gymnasium compiles it, but with MuJoCo's warnings (HalfCheetah's
+    deprecated settotalmass) dropped instead of appended to MUJOCO_LOG.TXT in the working
+    directory, which `make test` left in the repository's root."""
+    import mujoco  # noqa: PLC0415
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "-v4 is out of date"
+            return gymnasium.make(TASKS[name].gym_id)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def test_the_reference_tasks_leave_no_mujoco_log(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in MUJOCO_ENVS:
+        gym_env(name).close()
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("name", MUJOCO_ENVS)
