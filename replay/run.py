@@ -424,8 +424,14 @@ class Run:
         the final policy on fresh episodes is `evaluation` (`/run/evaluation`), when recorded."""
         if last < 1:
             raise ValueError(f"last must be >= 1; got {last}")
-        J = self.J
-        return float(J[-last:].mean()) if len(J) else float("nan")
+        n = self.n_iterations
+        if getattr(self, "_series", None) is not None or self._index is None:
+            J = self.J[-last:]
+        else:  # the last iterations' scalars only (info reads no other chunk)
+            first = max(n - last, 0)
+            J = np.array([m.J for _, m in self._index.messages(("/iteration/scalars",), log_time(first), log_time(n))
+                          if first <= m.iteration < n], dtype=float)
+        return float(J.mean()) if len(J) else float("nan")
 
     @property
     def final_J(self) -> float:

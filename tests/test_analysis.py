@@ -284,7 +284,7 @@ def test_learning_band_needs_3_seeds_else_each_seeds_curve(runs, kept_figures):
     assert max(max(line.get_ydata()) for line in ax.lines if len(line.get_ydata()) > 2) < 0  # LQR: J <= 0
 
 
-def test_thousands_of_runs_give_readable_figures_and_no_warning(kept_figures, tmp_path):
+def test_thousands_of_runs_give_readable_figures_and_no_warning(kept_figures):
     """2,000 runs: a 1,000-entry legend and a matplotlib warning; 2-D partitions one panel per seed."""
     base = read_run(SAMPLE)
     rng = np.random.default_rng(0)
@@ -298,7 +298,9 @@ def test_thousands_of_runs_give_readable_figures_and_no_warning(kept_figures, tm
              for seed in range(30)]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        report_module.draw_figures(tmp_path, many, summarize(many, False), False)
+        images = report_module.draw_figures(many, summarize(many, False), False)
+    assert sorted(images) == ["final-J.png", "learning-lqr1d.png", "learning-lqr2d.png", "partitions-lqr1d.png",
+                              "partitions-lqr2d.png"]
     plt = kept_figures
     for n in plt.get_fignums():
         for ax in plt.figure(n).axes:
