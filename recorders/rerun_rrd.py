@@ -32,6 +32,7 @@ import uuid
 
 import numpy as np
 
+from . import rerun_native as rn
 from .output import OutputFile
 
 
@@ -247,7 +248,7 @@ class Rows:
     """Rows of one entity waiting to be sent with one `send_columns` call."""
 
     def __init__(self, kind: str) -> None:
-        self.kind = kind  # "scalars", "points", "strips", "boxes"
+        self.kind = kind  # "scalars", "points", "strips", "boxes", "dynamic"
         self.times: list[tuple] = []
         self.parts: dict[str, list] = {}
 
@@ -257,55 +258,101 @@ class Rows:
             self.parts.setdefault(name, []).append(value)
 
 
+class _Target:
+    """One recording stream the writer feeds (the file's, or a live viewer's), and what waits to be sent to it.
+
+    Per-iteration rows are sent every `flush_iterations` iterations or `flush_seconds` seconds."""
+
+    def __init__(self, stream, flush_iterations: float, flush_seconds: float) -> None:
+        self.stream = stream
+        self.flush_iterations, self.flush_seconds = flush_iterations, flush_seconds
+        self.rows: dict[str, Rows] = {}
+        self.scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
+        self.pending = 0
+        self.last_flush = time.monotonic()
+
+    def due(self) -> bool:
+        return self.pending >= self.flush_iterations or time.monotonic() - self.last_flush >= self.flush_seconds
+
+
 # -- the writer ---------------------------------------------------------------------------------
 
 FLUSH_TIMEOUT = 60.0  # seconds the SDK may take to finish encoding the recording at close before it is an error
+LIVE_SECONDS = 0.25  # a live viewer gets the buffered rows at least this often
+LIVE_TIMEOUT = 10.0  # seconds a live viewer may take to accept the end of the stream (then it is left)
+
+
+def application_id(env: str, algo: str) -> str:
+    """One Rerun application per (environment, algorithm): Rerun keeps one blueprint per application,
+    and the views of an lqr1d and an lqr2d run (or of GAPS and GPOMDP) have different layouts."""
+    return f"{APPLICATION_ID} {env} {algo}"
+
+
+def recording_name(env: str, algo: str, seed) -> str:
+    return f"{env}/{algo}/seed{seed}"
 
 
 class RrdWriter:
     """Receives frames (`frame(kind, fields)`); `close()` writes the .rrd (raises OSError naming the
-    file if it cannot: then nothing is written, and an existing file stays as it was)."""
+    file if it cannot: then nothing is written, and an existing file stays as it was).
 
-    def __init__(self, path: str, *, metadata: dict, flush_seconds: float | None = None, flush_iterations: int = 1000,
-                 recording_id: str | None = None, color_by: str | int = "norm", force: bool = False) -> None:
-        import rerun as rr  # noqa: PLC0415 - only the process that writes the .rrd pays for the SDK
-        import rerun.blueprint as rrb  # noqa: PLC0415
+    path=None writes no file (a live view only). live: the gRPC URL of a viewer
+    (rerun+http://127.0.0.1:PORT/proxy) that gets the same recording as it is made, its rows at
+    least every `live_seconds`; the file's chunks do not depend on it, and a viewer that goes
+    away changes nothing in the file."""
 
-        self._rr, self._rrb = rr, rrb
+    def __init__(self, path: str | None, *, metadata: dict, flush_seconds: float | None = None,
+                 flush_iterations: int = 1000, recording_id: str | None = None, color_by: str | int = "norm",
+                 force: bool = False, live: str | None = None, live_seconds: float = LIVE_SECONDS) -> None:
+        rn.load()  # pyarrow and the SDK's native core: only the process that writes pays for them
         self.path = path
-        self._output = OutputFile.create(path, force=force)  # an existing file is held (locked) until close
-        self._stream = None
+        self._output = OutputFile.create(path, force=force) if path is not None else None  # held (locked) until close
         self.metadata = metadata or {}
         self.flush_seconds = math.inf if flush_seconds is None else flush_seconds
         self.flush_iterations = flush_iterations
         self.recording_id = recording_id
         self.color_by = color_by
-        self._rec = None
-        self._rows: dict[str, Rows] = {}
-        self._pending_iterations = 0
-        self._last_flush = time.monotonic()
+        self.live, self.live_seconds = live, live_seconds
+        self._file: _Target | None = None
+        self._live: _Target | None = None
+        self._targets: list[_Target] = []
         self._canvas_keys: dict[str, tuple] = {}
         self._images: dict[str, bytes] = {}
-        self._scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
-        self._last_draw: dict | None = None
-        self._last_iteration = 0
+        self._last_iteration = -1
         self._last_epoch = 0
+        self.record_identity = ""  # which record the view shows (`recorders.mcap_reader.record_identity`)
 
     # -- frames ----------------------------------------------------------------------------------
 
     def frame(self, kind: str, f: dict) -> None:
         getattr(self, "_" + kind)(f)
 
+    def _record(self, f: dict) -> None:
+        self.record_identity = str(f["identity"])
+
+    @property
+    def iterations(self) -> int:
+        """Iterations received (the last one's index + 1)."""
+        return self._last_iteration + 1
+
     def close(self) -> None:
         try:
-            if self._rec is None:
+            self._close_file()
+        finally:
+            self._close_live()
+
+    def _close_file(self) -> None:
+        try:
+            target, self._file = self._file, None
+            if target is None:
                 return
-            self._flush()
-            rec, self._rec = self._rec, None
+            self._flush(target)
+            stream = target.stream
+            stream.send_property("view", rn.values("gaps.View", record=self.record_identity, iterations=self.iterations))
             try:
-                rec.flush(timeout_sec=FLUSH_TIMEOUT)
-                rec.disconnect()  # ends the stream with the .rrd footer
-                data = self._stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT) or b""
+                stream.flush(FLUSH_TIMEOUT)
+                stream.disconnect()  # ends the stream with the .rrd footer
+                data = stream.read(flush=True, timeout=FLUSH_TIMEOUT)
             except RuntimeError as e:  # the SDK's timeout, or a failed flush
                 raise OSError(errno.ETIMEDOUT, f"the Rerun SDK did not finish the recording ({e}); nothing was written",
                               self.path) from None
@@ -317,43 +364,60 @@ class RrdWriter:
             except OSError as e:
                 raise OSError(e.errno, f"{e.strerror}; nothing was written (a view is written whole)", self.path) from None
         finally:
-            self._output.close()
+            if self._output is not None:
+                self._output.close()
+
+    def _close_live(self) -> None:
+        target, self._live = self._live, None
+        if target is None:
+            return
+        try:  # the viewer keeps what it got; one that went away (closed, crashed) does not stop anything
+            self._flush(target)
+            target.stream.flush(LIVE_TIMEOUT)
+        except RuntimeError:
+            pass
+        finally:
+            target.stream.disconnect()
 
     def discard(self) -> None:
         """Close without writing anything: no .rrd appears (an existing one stays as it was)."""
-        if self._rec is not None:
-            self._rec.disconnect()
-            self._rec = None
-            self._stream.read(flush=False)  # drained, so the SDK does not warn about dropped data
-        self._output.close()
+        if self._file is not None:
+            stream, self._file = self._file.stream, None
+            stream.disconnect()
+            stream.read(flush=False)  # drained, so the SDK does not warn about dropped data
+        if self._output is not None:
+            self._output.close()
+        self._close_live()
 
     def _times(self, iteration: int, epoch: int, search: int | None = None) -> tuple:
         return (int(iteration), int(epoch)) if search is None else (int(iteration), int(epoch), int(search))
 
     def _at(self, iteration: int, epoch: int, search: int | None = None) -> None:
-        rec = self._rec
-        rec.reset_time()
-        rec.set_time(ITERATION, sequence=int(iteration))
-        rec.set_time(EPOCH, sequence=int(epoch))
-        if search is not None:
-            rec.set_time(SEARCH, sequence=int(search))
+        times = {ITERATION: iteration, EPOCH: epoch} if search is None else {ITERATION: iteration, EPOCH: epoch,
+                                                                             SEARCH: search}
+        for t in self._targets:
+            t.stream.at(**times)
+
+    def _log(self, entity: str, components: dict, *, static: bool = False) -> None:
+        for t in self._targets:
+            t.stream.log(entity, components, static=static)
 
     def _buffer(self, entity: str, kind: str, times: tuple, **components) -> None:
-        rows = self._rows.get(entity)
-        if rows is None or (rows.times and len(rows.times[0]) != len(times)):
-            if rows is not None:  # another index set: send what is there first
-                self._send(entity, rows)
-            rows = self._rows[entity] = Rows(kind)
-        rows.add(times, **components)
+        for t in self._targets:
+            rows = t.rows.get(entity)
+            if rows is None or (rows.times and len(rows.times[0]) != len(times)):
+                if rows is not None:  # another index set: send what is there first
+                    self._send(t, entity, rows)
+                rows = t.rows[entity] = Rows(kind)
+            rows.add(times, **components)
 
     # -- start -----------------------------------------------------------------------------------
 
     def _start(self, f: dict) -> None:
-        rr, rrb = self._rr, self._rrb
         c = f["config"]
         self.dS, self.dA, self.axes = f["state_dim"], f["action_dim"], f["axes"]
         self.piecewise, self.family = f["policy_kind"] == "piecewise", f["base_family"]
-        self.iterations, self.horizon = c["iterations"], c["horizon"]
+        self.iterations_planned, self.horizon = c["iterations"], c["horizon"]
         self.threshold = c["convergence_threshold"]
         self.boxes = (f["low"], f["high"]) if self.piecewise else None
         self.J_star = f.get("J_star")
@@ -363,49 +427,57 @@ class RrdWriter:
         config_json = json.dumps(c, sort_keys=True)
         rid = self.recording_id or str(
             uuid.uuid5(uuid.NAMESPACE_URL, "gaps-run:" + json.dumps([config_json, run_meta, versions], sort_keys=True)))
-        # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
-        # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False,
-                                 batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
-        rec.set_log_time_enabled(False)
-        rec.set_log_tick_enabled(False)
-        self._stream = rec.binary_stream()  # in memory; close() writes the file whole
-        rec.send_blueprint(self._blueprint(f), make_active=False, make_default=True)
-        self._rec = rec
-        rec.send_recording_name(f"{c['env']} {c['algo']} seed {c['seed']}")
-        rec.send_property("run", _values(rr, "gaps.Run",
-            env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
-            discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
-            params_per_region=f["params_per_region"], **run_meta))
-        # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
-        # setting's type never changes between runs.
-        rec.send_property("config", _values(rr, "gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
-                                                                   for k, v in c.items()}))
-        rec.send_property("split_test", _values(rr, "gaps.SplitTest", **f["split_test"]))
-        if versions:
-            rec.send_property("versions", _values(rr, "gaps.Versions", **{k.replace("-", "_"): v for k, v in versions.items()}))
+        app = application_id(c["env"], c["algo"])
+        blueprint = self._blueprint(f)
+        if self._output is not None:
+            # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
+            # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
+            stream = rn.Stream(app, rid, rows_per_chunk=1)
+            stream.to_memory()  # close() writes the file whole
+            self._file = _Target(stream, self.flush_iterations, self.flush_seconds)
+        if self.live is not None:
+            stream = rn.Stream(app, rid)
+            stream.connect(self.live)
+            self._live = _Target(stream, math.inf, self.live_seconds)
+        self._targets = [t for t in (self._file, self._live) if t is not None]
+        for t in self._targets:
+            # make_active: a viewer that drew a frame of this recording before the blueprint arrived has
+            # already made its own layout for the application; only an active blueprint replaces it.
+            t.stream.send_blueprint(blueprint, make_active=True, make_default=True)
+            t.stream.send_recording_name(recording_name(c["env"], c["algo"], c["seed"]))
+            t.stream.send_property("run", rn.values(
+                "gaps.Run", env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
+                discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
+                params_per_region=f["params_per_region"], **run_meta))
+            # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
+            # setting's type never changes between runs.
+            t.stream.send_property("config", rn.values("gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
+                                                                         for k, v in c.items()}))
+            t.stream.send_property("split_test", rn.values("gaps.SplitTest", **f["split_test"]))
+            if versions:
+                t.stream.send_property("versions", rn.values("gaps.Versions", **{k.replace("-", "_"): v
+                                                                                 for k, v in versions.items()}))
         for entity, (name, colour, width) in SERIES.items():
-            rec.log(entity, rr.SeriesLines(names=name, colors=[colour], widths=width), static=True)
+            self._log(entity, rn.series_lines(name, colour, width), static=True)
         for entity, (name, colour, size) in POINT_SERIES.items():
-            rec.log(entity, rr.SeriesPoints(names=name, colors=[colour], marker_sizes=size), static=True)
-        rec.log("run/description", rr.TextDocument(self._description(f, run_meta, versions), media_type="text/markdown"),
-                static=True)
+            self._log(entity, rn.series_points(name, colour, size), static=True)
+        self._log("run/description", rn.text_document(self._description(f, run_meta, versions), "text/markdown"),
+                  static=True)
         if self.dS == 1:  # the band image (one row) always covers the whole canvas
-            rec.log("policy/bands", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / 2, 1.0]), static=True)
+            self._log("policy/bands", rn.transform(scale=[W / IMAGE_SHAPE[1], H / 2, 1.0]), static=True)
         if self.dS >= 2:  # the fill image always covers the whole canvas; the colour bar is fixed
-            rec.log("state/fill", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / IMAGE_SHAPE[0], 1.0]), static=True)
+            self._log("state/fill", rn.transform(scale=[W / IMAGE_SHAPE[1], H / IMAGE_SHAPE[0], 1.0]), static=True)
             lut = (DIVERGING if self._signed() else SEQUENTIAL)[::-1][:, None, :]  # top = high
-            rec.log("state/legend/bar", rr.Transform3D(translation=[W + 0.06, 0.0, 0.0], scale=[0.05, H / len(lut), 1.0]),
-                    static=True)
-            rec.log("state/legend/bar", rr.Image(np.ascontiguousarray(np.repeat(lut, 1, axis=1)), color_model="RGBA"),
-                    static=True)
+            self._log("state/legend/bar", {**rn.transform(translation=[W + 0.06, 0.0, 0.0],
+                                                          scale=[0.05, H / len(lut), 1.0]),
+                                           **rn.image(np.ascontiguousarray(lut), "RGBA")}, static=True)
         if self.piecewise:
             hp = float(Canvas((0.0, 1.0), SEARCH_Y).cy(math.pi / 2))
-            rec.log("search/half_pi", rr.LineStrips2D([[[0.0, hp], [W, hp]]], colors=[GOLD], radii=-1.0), static=True)
+            self._log("search/half_pi", rn.line_strips([np.array([[0.0, hp], [W, hp]])], [GOLD], -1.0), static=True)
         self._at(0, 0)
-        rec.log("log", rr.TextLog(
+        self._log("log", rn.text_log(
             f"run started: {c['algo']} on {f['env_name']} (dS={self.dS}, dA={self.dA}), N={c['batch']}, H={c['horizon']}, "
-            f"{c['iterations']} iterations, seed {c['seed']}", level="INFO"))
+            f"{c['iterations']} iterations, seed {c['seed']}", "INFO"))
         if self.piecewise:
             self._log_partition(f, 0, 0)
 
@@ -431,14 +503,15 @@ class RrdWriter:
 
     # -- blueprint -------------------------------------------------------------------------------
 
-    def _blueprint(self, f: dict):
-        rrb = self._rrb
+    def _blueprint(self, f: dict) -> rn.Blueprint:
         c = f["config"]
-        no_legend = rrb.PlotLegend(visible=False)
         star = ", J* of the best linear policy (red)" if self.J_star is not None else ""
 
         def series(origin, name, contents=None, **kw):
-            return rrb.TimeSeriesView(origin=origin, contents=contents or "$origin/**", name=name, plot_legend=no_legend, **kw)
+            return rn.View("TimeSeries", origin, name, contents=contents or ["$origin/**"], legend=False, **kw)
+
+        def canvas(origin, name, x_range, y_range):
+            return rn.View("2D", origin, name, bounds=(tuple(x_range), tuple(y_range)))
 
         step = float(c["step_size"])
         views = [
@@ -446,42 +519,32 @@ class RrdWriter:
                    contents=["metrics/J", "metrics/J_band/**", "metrics/J_star"]),
             series("metrics/grad_norm", "Gradient norm |mean gradient|"),
             series("metrics/convergence", f"Convergence: log10 T; an expansion is tried once T <= {self.threshold:g} (red)"),
-            series("metrics/step_size", "Step size", axis_y=rrb.ScalarAxis(range=(0.0, 1.2 * step if step > 0 else 1.0))),
+            series("metrics/step_size", "Step size", y_range=(0.0, 1.2 * step if step > 0 else 1.0)),
             series("size", "Regions (blue) and parameters (orange)"),
         ]
         if self.piecewise:
             views += [series("split_test", "Split test per search: smallest p (grey), chosen p (gold), alpha (red)",
                              contents=["split_test/p_min", "split_test/p_chosen", "split_test/alpha"]),
                       series("split_test/valid_candidates", "Valid candidates per search")]
-        left = rrb.Vertical(*views)
         what = self._colour_what()
         if self.dS == 1:
-            middle = [rrb.Spatial2DView(origin="policy", name=f"Policy now: {what} over the state (bands: regions)",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS)),
-                      rrb.Spatial2DView(origin="trajectories", name="Trajectories of the batch (x: step t, y: state s)",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+            middle = [canvas("policy", f"Policy now: {what} over the state (bands: regions)", **BOUNDS),
+                      canvas("trajectories", "Trajectories of the batch (x: step t, y: state s)", **BOUNDS)]
         else:
             a, b = self.axes
-            middle = [rrb.Spatial2DView(origin="state", name=f"Partition now (x: s[{a}], y: s[{b}]; fill: {what})",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS_LEGEND)),
-                      rrb.Spatial2DView(origin="trajectories", name=f"Trajectories of the batch (x: s[{a}], y: s[{b}])",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+            middle = [canvas("state", f"Partition now (x: s[{a}], y: s[{b}]; fill: {what})", **BOUNDS_LEGEND),
+                      canvas("trajectories", f"Trajectories of the batch (x: s[{a}], y: s[{b}])", **BOUNDS)]
         right = []
         if self.piecewise:
-            right += [rrb.Spatial2DView(origin="search", name="Latest split search: mean angle per candidate (green valid, "
-                                        "red invalid, grey below: too few angles)",
-                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.2, H + 0.17])),
-                      rrb.Spatial2DView(origin="search_angles", name="Latest search: histogram of the chosen candidate's "
-                                        "angles (none valid: of the candidates' mean angles)",
-                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.1, H + 0.22]))]
-        right += [rrb.TextLogView(origin="log", name="Log"), rrb.TextDocumentView(origin="run", name="Run")]
+            right += [canvas("search", "Latest split search: mean angle per candidate (green valid, red invalid, grey "
+                             "below: too few angles)", BOUNDS["x_range"], [-0.2, H + 0.17]),
+                      canvas("search_angles", "Latest search: histogram of the chosen candidate's angles (none valid: "
+                             "of the candidates' mean angles)", BOUNDS["x_range"], [-0.1, H + 0.22])]
+        right += [rn.View("TextLog", "log", "Log"), rn.View("TextDocument", "run", "Run")]
         shares = [1.6, 1.0, 0.9, 0.7] if self.piecewise else [1.0, 1.0]
-        return rrb.Blueprint(
-            rrb.Horizontal(left, rrb.Vertical(*middle), rrb.Vertical(*right, row_shares=shares), column_shares=[1.2, 1.45, 1.15]),
-            rrb.TimePanel(timeline=ITERATION, play_state="following", state="collapsed"),
-            rrb.BlueprintPanel(state="collapsed"),
-            rrb.SelectionPanel(state="collapsed"),
-        )
+        return rn.Blueprint(rn.Container("Horizontal", [rn.Container("Vertical", views), rn.Container("Vertical", middle),
+                                                        rn.Container("Vertical", right, shares)], [1.2, 1.45, 1.15]),
+                            timeline=ITERATION)
 
     @staticmethod
     def _description(f: dict, run_meta: dict, versions: dict) -> str:
@@ -501,7 +564,6 @@ class RrdWriter:
     def _iteration(self, f: dict) -> None:
         k, epoch = f["iteration"], f["epoch"]
         self._last_iteration, self._last_epoch = k, epoch
-        when = self._times(k, epoch)
         J, se = _num(f["J"]), _num(f["J_stderr"])
         T = _num(f["convergence_statistic"])
         values = {"metrics/J": J, "metrics/J_stderr": se, "metrics/J_band/upper": J + 2 * se,
@@ -511,14 +573,16 @@ class RrdWriter:
                   "metrics/convergence/log10_threshold": math.log10(self.threshold),
                   "size/regions": float(f["regions"]), "size/parameters": float(f["parameters"]),
                   "metrics/J_star": self.J_star if self.J_star is not None else math.nan}
-        self._scalars.append((k, epoch, [values[e] for e in SCALARS]))
+        row = (k, epoch, [values[e] for e in SCALARS])
         if f.get("failed_searches"):
             self._at(k, f["batch_epoch"])
-            self._rec.log("log", self._rr.TextLog(
-                f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", level="WARN"))
-        self._pending_iterations += 1
-        if self._pending_iterations >= self.flush_iterations or time.monotonic() - self._last_flush >= self.flush_seconds:
-            self._flush()
+            self._log("log", rn.text_log(
+                f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", "WARN"))
+        for t in self._targets:
+            t.scalars.append(row)
+            t.pending += 1
+            if t.due():
+                self._flush(t)
 
     def _regions_now(self, f: dict):
         """(low, high, values (M, C)) of the policy in the frame, boxes clipped to the visited range."""
@@ -564,11 +628,10 @@ class RrdWriter:
         band = np.clip(np.searchsorted(x1, centres, side="left"), 0, len(x1) - 1)
         row = np.where((band % 2 == 0)[:, None], np.array(BAND_A[:3], np.uint8), np.array(BAND_B[:3], np.uint8))
         self._at(*when)
-        rr = self._rr
         key = row.tobytes()
         if self._images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
             self._images["policy/bands"] = key
-            self._rec.log("policy/bands", rr.Image(np.ascontiguousarray(np.stack([row, row])), color_model="RGB"))
+            self._log("policy/bands", rn.image(np.ascontiguousarray(np.stack([row, row])), "RGB"))
         self._buffer("policy/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(x0, np.float64),
                      high=np.asarray(x1, np.float64), value=np.asarray(v, np.float64), region=np.asarray(order, np.int64))
         self._buffer("policy/curve", "strips", when, points=canvas.xy(np.stack([xs, ys], axis=1)),
@@ -597,13 +660,12 @@ class RrdWriter:
         for m in range(len(v)):
             ids[max(r0[m], 0):min(r1[m], rows), max(c0[m], 0):min(c1[m], cols)] = m + 1
         self._at(*when)
-        rr = self._rr
-        self._rec.log("state", rr.AnnotationContext([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
-                                                     for m in range(len(v))]))
+        self._log("state", rn.annotation_context([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
+                                                  for m in range(len(v))]))
         key = ids.tobytes()
         if self._images.get("state/fill") != key:
             self._images["state/fill"] = key
-            self._rec.log("state/fill", rr.SegmentationImage(ids, opacity=1.0))
+            self._log("state/fill", rn.segmentation_image(ids, 1.0))
         self._buffer("state/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(blo, np.float64),
                      high=np.asarray(bhi, np.float64), value=np.asarray(v, np.float64))
         a = canvas.xy(blo)
@@ -646,8 +708,6 @@ class RrdWriter:
         self._buffer(f"{root}/axes/lines", "strips", when, points=np.concatenate(strips).astype(np.float32),
                      lengths=np.array([len(s) for s in strips]), colors=np.array(colours, np.uint8))
         self._buffer(f"{root}/axes/labels", "points", when, positions=pos, labels=text)
-
-    # -- searches and splits ---------------------------------------------------------------------
 
     def _search(self, f: dict) -> None:
         when = self._times(f["iteration"], f["epoch"], f["search"])
@@ -715,19 +775,21 @@ class RrdWriter:
     def _split(self, f: dict) -> None:
         self.boxes = (f["low"], f["high"])
         self._log_partition(f, f["iteration"], f["new_epoch"])
-        self._rec.log("log", self._rr.TextLog(
+        self._log("log", rn.text_log(
             f"iteration {f['iteration']}: split region {f['region']} at s[{f['axis']}] <= {f['threshold']:.6g} -> "
-            f"{f['n_regions']} regions (new region {f['new_region']}, epoch {f['new_epoch']})", level="INFO"))
+            f"{f['n_regions']} regions (new region {f['new_region']}, epoch {f['new_epoch']})", "INFO"))
 
     def _log_partition(self, f: dict, iteration: int, epoch: int) -> None:
         """The exact partition (node arrays, float64) whenever it changes."""
         self._at(iteration, epoch)
-        self._rec.log("partition", _values(self._rr, "gaps.Partition",
-            n_regions=f["n_regions"], axis=f["tree_axis"], threshold=_nan_null(f["tree_threshold"]), left=f["tree_left"],
-            right=f["tree_right"], region=f["tree_region"], low=f["low"].ravel(), high=f["high"].ravel()))
+        self._log("partition", rn.values(
+            "gaps.Partition", n_regions=f["n_regions"], axis=f["tree_axis"], threshold=f["tree_threshold"],
+            left=f["tree_left"], right=f["tree_right"], region=f["tree_region"], low=f["low"].ravel(),
+            high=f["high"].ravel()))
 
     def _finished(self, f: dict) -> None:
-        self._flush()
+        for t in self._targets:
+            self._flush(t)
         last = max(f["iterations"] - 1, 0)
         self._at(last, f["epoch"])
         reason = f["reason"]
@@ -735,113 +797,67 @@ class RrdWriter:
         stopped = f"; expansion stopped: {f['expansion_stopped']}" if f["expansion_stopped"] else ""
         message = f" ({f['message']})" if f["message"] else ""
         final_J = _num(f["final_J"])
-        self._rec.log("log", self._rr.TextLog(
+        self._log("log", rn.text_log(
             f"run finished ({reason}): {f['iterations']} iterations, {f['n_splits']} splits, final J {final_J:.6g}"
-            f"{stopped}{message}", level=level))
-        self._rec.log("run/finished", _values(self._rr, "gaps.RunFinished",
-            reason=reason, iterations=f["iterations"], n_splits=f["n_splits"], expansion_stopped=f["expansion_stopped"],
-            final_J=_nan_null(np.array([final_J])), final_params=f["final_params"], message=f["message"]))
+            f"{stopped}{message}", level))
+        self._log("run/finished", rn.values(
+            "gaps.RunFinished", reason=reason, iterations=f["iterations"], n_splits=f["n_splits"],
+            expansion_stopped=f["expansion_stopped"], final_J=np.array([final_J]), final_params=f["final_params"],
+            message=f["message"]))
 
     # -- sending ---------------------------------------------------------------------------------
 
-    def _flush(self) -> None:
-        if self._scalars:
-            rr = self._rr
-            its = np.array([r[0] for r in self._scalars], np.int64)
-            epochs = np.array([r[1] for r in self._scalars], np.int64)
-            values = np.array([r[2] for r in self._scalars], np.float64)
+    def _flush(self, t: _Target) -> None:
+        if t.scalars:
+            its = np.array([r[0] for r in t.scalars], np.int64)
+            epochs = np.array([r[1] for r in t.scalars], np.int64)
+            values = np.array([r[2] for r in t.scalars], np.float64)
             for j, entity in enumerate(SCALARS):
                 ok = np.isfinite(values[:, j])  # NaN (e.g. T before its window is full): no row
                 if ok.any():
-                    self._rec.send_columns(entity, indexes=[rr.TimeColumn(ITERATION, sequence=its[ok]),
-                                                            rr.TimeColumn(EPOCH, sequence=epochs[ok])],
-                                           columns=rr.Scalars.columns(scalars=values[ok, j]))
-            self._scalars = []
-        for entity, rows in self._rows.items():
-            self._send(entity, rows)
-        self._rows = {}
-        self._pending_iterations = 0
-        self._last_flush = time.monotonic()
+                    t.stream.send_columns(entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, rn.scalars_column(values[ok, j]))
+            t.scalars = []
+        for entity, rows in t.rows.items():
+            self._send(t, entity, rows)
+        t.rows = {}
+        t.pending = 0
+        t.last_flush = time.monotonic()
 
-    def _send(self, entity: str, rows: Rows) -> None:
+    def _send(self, t: _Target, entity: str, rows: Rows) -> None:
         if not rows.times:
             return
-        rr = self._rr
-        t = np.array(rows.times, np.int64)
-        index = [rr.TimeColumn(ITERATION, sequence=t[:, 0]), rr.TimeColumn(EPOCH, sequence=t[:, 1])]
-        if t.shape[1] == 3:
-            index.append(rr.TimeColumn(SEARCH, sequence=t[:, 2]))
+        times = np.array(rows.times, np.int64)
+        index = {ITERATION: times[:, 0], EPOCH: times[:, 1]}
+        if times.shape[1] == 3:
+            index[SEARCH] = times[:, 2]
         p = rows.parts
         if rows.kind == "scalars":
-            columns = rr.Scalars.columns(scalars=np.array(p["scalars"], np.float64))
+            columns = rn.scalars_column(np.array(p["scalars"], np.float64))
         elif rows.kind == "strips":
-            n_strips = [len(x) for x in p["lengths"]]
-            columns = rr.LineStrips2D.columns(
-                strips=_strips_array(rr, np.concatenate(p["points"]).reshape(-1, 2), np.concatenate(p["lengths"])),
-                colors=np.concatenate(p["colors"]), radii=np.full(sum(n_strips), -1.0, np.float32)).partition(n_strips)
+            columns = rn.strips_column(np.concatenate(p["points"]).reshape(-1, 2), np.concatenate(p["lengths"]),
+                                       [len(x) for x in p["lengths"]], np.concatenate(p["colors"]), -1.0)
         elif rows.kind == "points":
             n = [len(x) for x in p["positions"]]
             total = sum(n)
-            kw = dict(colors=np.concatenate(p["colors"]) if "colors" in p else np.tile(np.array([FRAME], np.uint8), (total, 1)),
-                      radii=np.concatenate(p["radii"]) if "radii" in p else np.zeros(total, np.float32))
-            if "labels" in p:
-                kw["labels"] = _utf8([s for x in p["labels"] for s in x])
-            columns = rr.Points2D.columns(positions=np.concatenate(p["positions"]), **kw).partition(n)
+            columns = rn.points_column(
+                np.concatenate(p["positions"]).reshape(-1, 2), n,
+                np.concatenate(p["colors"]) if "colors" in p else np.tile(np.array([FRAME], np.uint8), (total, 1)),
+                np.concatenate(p["radii"]) if "radii" in p else np.zeros(total, np.float32),
+                [s for x in p["labels"] for s in x] if "labels" in p else None)
         elif rows.kind == "dynamic":
             names = [k for k in p if k != "archetype"]
             n = [len(x) for x in p[names[0]]]
-            comps = {k: _arrow_column(np.concatenate(p[k])) for k in names}
-            columns = rr.DynamicArchetype.columns(p["archetype"][0], components=comps).partition(n)
+            columns = rn.values_column(p["archetype"][0], n, **{k: np.concatenate(p[k]) for k in names})
         else:  # boxes
             n = [len(x) for x in p["centers"]]
-            columns = rr.Boxes2D.columns(centers=np.concatenate(p["centers"]), half_sizes=np.concatenate(p["half_sizes"]),
-                                         colors=np.concatenate(p["colors"]), labels=_utf8([s for x in p["labels"] for s in x]),
-                                         radii=np.full(sum(n), -1.0, np.float32)).partition(n)
-        self._rec.send_columns(entity, indexes=index, columns=columns)
+            columns = rn.boxes_column(np.concatenate(p["centers"]), np.concatenate(p["half_sizes"]), n,
+                                      np.concatenate(p["colors"]), [s for x in p["labels"] for s in x], -1.0)
+        t.stream.send_columns(entity, index, columns)
         rows.times, rows.parts = [], {}
 
 
 def _num(x) -> float:
     return float(x)  # "nan", "inf" strings from the frame included
-
-
-def _values(rr, archetype: str, **components):
-    """Named values under a gaps archetype: their types never collide with another archetype's same-named values."""
-    return rr.DynamicArchetype(archetype, components=components)
-
-
-def _nan_null(x: np.ndarray):
-    """A float64 arrow array with NaN as null (`rerun rrd compare` counts NaN != NaN; null == null)."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    x = np.asarray(x, dtype=np.float64)
-    nan = np.isnan(x)
-    return pa.array(np.where(nan, 0.0, x), type=pa.float64(), mask=nan)  # 0 under the mask: buffers compare equal
-
-
-def _arrow_column(a: np.ndarray):
-    """float64 with NaN as null; (n, k) arrays as n fixed-size lists of k."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    flat = _nan_null(a.ravel()) if a.dtype.kind == "f" else pa.array(a.ravel())
-    return pa.FixedSizeListArray.from_arrays(flat, a.shape[1]) if a.ndim == 2 else flat
-
-
-def _utf8(texts: list[str]):
-    import pyarrow as pa  # noqa: PLC0415
-
-    return pa.array(texts, type=pa.utf8())
-
-
-def _strips_array(rr, points: np.ndarray, lengths: np.ndarray):
-    """LineStrip2D arrow array from concatenated points and per-strip lengths (no per-strip Python work)."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    dt = rr.components.LineStrip2DBatch._ARROW_DATATYPE
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel(), type=pa.float32())
-    inner = pa.FixedSizeListArray.from_arrays(flat, type=dt.value_type)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dt)
 
 
 # -- the writer process -------------------------------------------------------------------------
