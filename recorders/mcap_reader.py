@@ -29,7 +29,8 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from gaps.events import Event, IterationDone, RunStarted
 
 from . import codec
-from .schema import CLASSES, ITERATION_TOPICS, PACKAGE, REQUIRED_ITERATION_TOPICS, TOPICS, FormatError
+from .schema import (CLASSES, ITERATION_TOPICS, PACKAGE, REQUIRED_ITERATION_TOPICS, TOPICS, WALL_CLOCK_TOPIC, FormatError,
+                     log_time, record_identity)
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_SIZE_LIMIT = 1 << 31  # refuse records above 2 GiB instead of allocating them
@@ -57,6 +58,12 @@ class Recording:
     @property
     def iterations(self) -> list[IterationDone]:
         return self.of(IterationDone)
+
+    @property
+    def identity(self) -> str:
+        """Which record this is (`schema.record_identity`); "" for a record without its start time."""
+        start = next((ns for event, _, ns, _ in self.wall_clock if event == "start"), None)
+        return record_identity(start) if start is not None else ""
 
 
 def open_mcap(path: Path):
@@ -261,6 +268,25 @@ class IndexedReader:
                             raise RecordingError(f"{self.path}: {e}") from None
 
 
+def record_state(path: str | Path) -> tuple[str, int, Recording | None]:
+    """(identity, complete iterations, the Recording when it had to be read whole) of the record at `path`.
+
+    A complete record answers from its index (the first chunk and the statistics); one cut short
+    or still being written is read front to back, and that reading is returned for reuse."""
+    index = open_indexed(path)
+    if index is not None:
+        try:
+            n = index.message_count("/iteration/update")
+            start = next((m for _, m in index.messages((WALL_CLOCK_TOPIC,), end=log_time(-1) + 1) if m.event == "start"),
+                         None)
+        finally:
+            index.close()
+        if start is not None:
+            return record_identity(start.unix_time_ns), n, None
+    recording = read_recording(path)
+    return recording.identity, len(recording.iterations), recording
+
+
 def open_indexed(path: str | Path) -> IndexedReader | None:
     """An IndexedReader on a complete recording, or None when it has no usable summary."""
     path = Path(path)
@@ -334,3 +360,168 @@ def _dispatch(rec: Recording, topic: str, msg, parts, started):
     elif topic == "/run/wall_clock":
         rec.wall_clock.append((msg.event, int(msg.iteration), int(msg.unix_time_ns), msg.elapsed_s))
     return started
+
+
+# -- following a record another process writes ------------------------------------------------------
+
+class RecordFollower:
+    """The events of a record that another process is writing (`gaps train`, `gaps resume`, a sweep's
+    worker), read as they become complete in the file: `poll()` returns the events added since the
+    last call, an iteration's `IterationDone` only once all its messages are in the file (it is one
+    chunk, CRC-checked). The file may be replaced by a longer one with the same start (a resume
+    renames its continued record over it): it is then reopened and read on from where it was.
+
+    `finished`: the record's footer was read (its writer closed it). `metadata`: its metadata records.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.finished = False
+        self.replaced = 0  # how often the file at `path` was replaced by another (a resume)
+        self.iterations = 0  # complete iterations returned so far
+        self._emitted_start = False
+        self._stream = None
+        self._open()
+
+    def _open(self) -> None:
+        if self._stream is not None:
+            self._stream.close()
+        self._stream = None
+        try:
+            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            return  # not there yet
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot open ({e.strerror})") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise RecordingError(f"{self.path}: not a regular file; a recording is a regular .mcap file")
+        self._stream = os.fdopen(fd, "rb")
+        self._offset = 0
+        self._topics: dict[int, str] = {}
+        self._parts: dict[int, dict[str, object]] = {}
+        self._started: RunStarted | None = None
+        self._rec = Recording(self.path)
+        self.finished = False
+
+    def close(self) -> None:
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+
+    @property
+    def exists(self) -> bool:
+        return self._stream is not None
+
+    def writer_alive(self) -> bool | None:
+        """Whether a process on this machine holds the record's writer lock (None: cannot tell here)."""
+        if self._stream is None:
+            return None
+        st = os.fstat(self._stream.fileno())
+        try:
+            locks = Path("/proc/locks").read_text()
+        except OSError:
+            return None
+        key = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
+        for line in locks.splitlines():
+            parts = line.split()
+            if len(parts) >= 6 and parts[1] == "FLOCK" and parts[3] == "WRITE":
+                try:
+                    major, minor, inode = parts[5].split(":")
+                    if (int(major, 16), int(minor, 16), int(inode)) == key:
+                        return True
+                except ValueError:
+                    continue
+        return False
+
+    def _was_replaced(self) -> bool:
+        try:
+            now = os.stat(self.path)
+        except FileNotFoundError:
+            return False  # (removed: what was read stays)
+        if self._stream is None:
+            return True
+        st = os.fstat(self._stream.fileno())
+        return (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino)
+
+    def poll(self) -> list[Event]:
+        """The events that became complete since the last call (raises RecordingError on damage)."""
+        events = self._read_new()
+        if not events and self._was_replaced():
+            had = self._stream is not None
+            self._open()
+            self.replaced += had
+            events = self._read_new()
+        return events
+
+    def _read_new(self) -> list[Event]:
+        if self._stream is None or self.finished:
+            return []
+        stream, size = self._stream, os.fstat(self._stream.fileno()).st_size
+        before = len(self._rec.events)
+        try:
+            while True:
+                if self._offset == 0:
+                    if size < len(MAGIC):
+                        break
+                    stream.seek(0)
+                    if stream.read(len(MAGIC)) != MAGIC:
+                        raise RecordingError(f"{self.path}: not an MCAP file")
+                    self._offset = len(MAGIC)
+                if size - self._offset < 9:
+                    break
+                stream.seek(self._offset)
+                opcode, length = struct.unpack("<BQ", stream.read(9))
+                if length > RECORD_SIZE_LIMIT:
+                    raise RecordingError(f"{self.path}: a record of {length} bytes at offset {self._offset}")
+                if size - self._offset - 9 < length:
+                    break  # being written
+                body = stream.read(length)
+                self._offset += 9 + length
+                self._record(opcode, body)
+                if opcode == Opcode.FOOTER:
+                    self.finished = True
+                    break
+        except CRCValidationError as e:
+            raise RecordingError(f"{self.path}: CRC check failed after {self.iterations} complete iterations ({e})") from None
+        except (FormatError, EndOfFile, struct.error, McapError, UnicodeDecodeError) as e:
+            raise RecordingError(f"{self.path}: unreadable after {self.iterations} complete iterations ({e})") from None
+        return self._new_events(self._rec.events[before:])
+
+    def _record(self, opcode: int, body: bytes) -> None:
+        if opcode == Opcode.CHUNK:
+            records = _chunk_records(Chunk.read(ReadDataStream(io.BytesIO(body))), f"chunk at {self._offset}")
+        elif opcode in (Opcode.METADATA, Opcode.CHANNEL, Opcode.MESSAGE):
+            data = ReadDataStream(io.BytesIO(body))
+            records = [Metadata.read(data) if opcode == Opcode.METADATA else Channel.read(data)
+                       if opcode == Opcode.CHANNEL else Message.read(data, len(body))]
+        else:
+            return  # header, indexes, summary: nothing the events need
+        for record in records:
+            if isinstance(record, Channel):
+                self._topics[record.id] = record.topic
+            elif isinstance(record, Metadata):
+                self.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Message):
+                topic = self._topics.get(record.channel_id)
+                if topic in TOPICS:
+                    self._started = _dispatch(self._rec, topic, _decode(topic, record.data), self._parts, self._started)
+
+    def _new_events(self, events: list[Event]) -> list[Event]:
+        """Drop what was returned before the file was replaced (a continued record repeats its prefix)."""
+        out = []
+        for e in events:
+            if isinstance(e, RunStarted):
+                if self._emitted_start:
+                    continue
+                self._emitted_start = True
+            elif hasattr(e, "iteration") and not isinstance(e, IterationDone) and e.iteration < self.iterations:
+                continue
+            elif isinstance(e, IterationDone):
+                if e.iteration < self.iterations:
+                    continue
+                self.iterations = e.iteration + 1
+            out.append(e)
+        del self._rec.events[:]  # returned: not kept
+        return out

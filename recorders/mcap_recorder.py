@@ -39,7 +39,7 @@ from gaps.events import Event, IterationDone, RunEvaluated, RunFinished, RunStar
 from . import codec
 from .mcap_writer import ChunkWriter
 from .output import OutputExists, OutputFile
-from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time
+from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time, record_identity
 
 RECORD_DTYPES = {"float64": "<f8", "float32": "<f4"}
 RECORD_BATCHES = ("all", "searches", "none")  # which iterations keep their batch (/iteration/batch)
@@ -146,6 +146,7 @@ class McapRecorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._t0 = time.monotonic()
+        self.identity = ""  # the record's identity (`schema.record_identity`), once the run's start is written
         self._pending_partition = None  # split applied during the current iteration
         self._started: RunStarted | None = None
         # (iteration, event, partition after it, splits so far) of the last two iterations handed over
@@ -178,11 +179,11 @@ class McapRecorder:
     def _write(self, topic: str, message, iteration: int) -> None:
         self._writer.add_message(self._channel(topic), log_time(iteration), message.SerializeToString(deterministic=True))
 
-    def _wall_clock(self, event: str, iteration: int, at: int) -> None:
-        msg = CLASSES["WallClock"](
-            event=event, iteration=iteration, unix_time_ns=time.time_ns(), elapsed_s=time.monotonic() - self._t0
-        )
+    def _wall_clock(self, event: str, iteration: int, at: int) -> int:
+        now = time.time_ns()
+        msg = CLASSES["WallClock"](event=event, iteration=iteration, unix_time_ns=now, elapsed_s=time.monotonic() - self._t0)
         self._write(WALL_CLOCK_TOPIC, msg, at)
+        return now
 
     def _fail(self, error: OSError) -> NoReturn:
         finished = self._writer.finished
@@ -236,7 +237,7 @@ class McapRecorder:
         self._write_metadata(run, e.config.seed)
         self._write("/run/started", started, -1)
         self._write("/partition", codec.encode_partition_snapshot(0, 0, e.partition, e.initial_params), -1)
-        self._wall_clock("start", -1, -1)
+        self.identity = record_identity(self._wall_clock("start", -1, -1))
         self._writer.end_chunk()
         self._writer.wait()  # the run's start is on disk: only now does the file appear at `path`
         if self._publish:

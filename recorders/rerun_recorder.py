@@ -69,8 +69,8 @@ class ViewFrames:
     every split and at the last iteration; the scalar series have every iteration.
     """
 
-    def __init__(self, emit, *, trajectories: int, trajectory_every: int, trajectory_points: int, view_every: int,
-                 projection: tuple[int, int]) -> None:
+    def __init__(self, emit, *, trajectories: int = 10, trajectory_every: int = 1, trajectory_points: int = 256,
+                 view_every: int = 10, projection: tuple[int, int] = (0, 1)) -> None:
         self.emit = emit
         self.trajectories, self.trajectory_every = trajectories, trajectory_every
         self.trajectory_points, self.view_every = trajectory_points, view_every
@@ -260,6 +260,8 @@ class RerunRecorder:
         flush_iterations: int = 1000,
         recording_id: str | None = None,
         background: bool = False,
+        live: str | None = None,
+        record_identity=None,
     ) -> None:
         if trajectories < 0 or trajectory_every < 1 or trajectory_points < 2 or view_every < 1:
             raise ValueError("trajectories must be >= 0, trajectory_every >= 1, trajectory_points >= 2, view_every >= 1")
@@ -267,20 +269,22 @@ class RerunRecorder:
             raise ValueError(f"projection must be two different state axes; got {projection}")
         if color_by != "norm" and not (isinstance(color_by, int) and color_by >= 0):
             raise ValueError(f"color_by must be 'norm' or an action component index; got {color_by!r}")
-        self.path = Path(path)
-        if self.path.exists() and not force:
+        self.path = Path(path) if path is not None else None
+        if self.path is not None and self.path.exists() and not force:
             raise RecordingExists(f"{self.path} exists; refusing to overwrite it (use --force)")
-        if not self.path.parent.is_dir():
+        if self.path is not None and not self.path.parent.is_dir():
             raise FileNotFoundError(f"directory {self.path.parent} does not exist")
-        options = dict(path=str(self.path), flush_seconds=flush_seconds, flush_iterations=flush_iterations,
-                       recording_id=recording_id, color_by=color_by, force=force)
+        options = dict(path=None if self.path is None else str(self.path), flush_seconds=flush_seconds,
+                       flush_iterations=flush_iterations, recording_id=recording_id, color_by=color_by, force=force,
+                       live=live)
+        self._identity = record_identity
         self._closed = False
         self._child = None
         self._writer = None
         self.error = ""  # why the background writer failed ("" while it works); the .rrd is then incomplete
         meta = metadata if metadata is not None else live_metadata(command_line)
         if background:
-            self._child = _spawn_writer()
+            self._child = _start_writer()
             write_frame(self._child.stdin, "open", {**options, "metadata": meta})
             emit = self._send
         else:
@@ -302,6 +306,10 @@ class RerunRecorder:
         if self._closed:
             return
         self._frames.record(event)
+        if isinstance(event, RunStarted) and self._identity is not None:
+            # which record this view shows: known once the record's recorder has the run's start
+            identity = self._identity() if callable(self._identity) else self._identity
+            self._frames.emit("record", {"identity": str(identity)})
         if isinstance(event, IterationDone):
             self.iterations_written += 1
             if self._child is not None and not self.error:
@@ -345,7 +353,7 @@ class RerunRecorder:
 class _Child:
     """The writer process: its stdin carries frames; its stderr is collected by a thread (never blocks it)."""
 
-    def __init__(self, process: subprocess.Popen) -> None:
+    def __init__(self, process) -> None:
         self.process, self.stdin = process, process.stdin
         self._err: list[bytes] = []
         self._reader = threading.Thread(target=lambda: self._err.append(process.stderr.read()), daemon=True)
@@ -358,6 +366,73 @@ class _Child:
 
     def stderr_text(self) -> str:
         return b"".join(self._err).decode(errors="replace")
+
+
+def _start_writer() -> _Child:
+    """The writer process: a fork of this one where that is safe (Linux), else a new interpreter."""
+    if sys.platform.startswith("linux") and hasattr(os, "fork"):
+        return _fork_writer()
+    return _spawn_writer()
+
+
+def _fork_writer() -> _Child:
+    """A copy of this process (numpy, the frames code: already loaded, no new interpreter to start)
+    that keeps only the pipes: every other inherited descriptor is closed at once, so no file,
+    lock (the record's) or socket of the trainer lives on in it. It ends with `os._exit`."""
+    frames_r, frames_w = os.pipe()
+    err_r, err_w = os.pipe()
+    try:
+        import fcntl  # noqa: PLC0415 - POSIX only
+
+        fcntl.fcntl(frames_w, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)  # see _spawn_writer
+    except (ImportError, OSError):
+        pass
+    pid = os.fork()
+    if pid == 0:  # the writer
+        code = 1
+        try:
+            os.dup2(frames_r, 0)
+            os.dup2(err_w, 2)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+            os.closerange(3, _max_fd())
+            os.setsid()  # a signal to the trainer's group is the trainer's (see _spawn_writer)
+            sys.stdout = open(1, "w", closefd=False)  # not the trainer's buffers (never flushed here)
+            sys.stderr = open(2, "w", buffering=1, closefd=False)
+            os.environ.setdefault("CI", "1")  # no usage analytics from a writer process
+            from .rerun_rrd import serve  # noqa: PLC0415
+
+            code = serve(0)
+        except BaseException as e:  # noqa: BLE001 - reported on the error pipe, the trainer reads it
+            try:
+                os.write(2, f"rerun writer: {type(e).__name__}: {e}\n".encode(errors="replace"))
+            except OSError:
+                pass
+        finally:
+            os._exit(code)
+    os.close(frames_r)
+    os.close(err_w)
+    return _Child(_Forked(pid, os.fdopen(frames_w, "wb", buffering=1 << 16), os.fdopen(err_r, "rb")))
+
+
+def _max_fd() -> int:
+    try:
+        return os.sysconf("SC_OPEN_MAX")
+    except (ValueError, OSError):
+        return 4096
+
+
+class _Forked:
+    """The part of subprocess.Popen that _Child uses, for a forked child."""
+
+    def __init__(self, pid: int, stdin, stderr) -> None:
+        self.pid, self.stdin, self.stderr = pid, stdin, stderr
+        self.returncode = None
+
+    def wait(self) -> int:
+        if self.returncode is None:
+            _, status = os.waitpid(self.pid, 0)
+            self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
 
 
 def _spawn_writer() -> _Child:

@@ -259,17 +259,23 @@ class Rows:
 
 
 class _Target:
-    """One recording stream the writer feeds (the file's, or a live viewer's), and what waits to be sent to it.
+    """One recording stream the writer feeds (the file's, or a live viewer's), what waits to be sent to
+    it, and what it was last sent (canvases, images: sent again only when they change).
 
-    Per-iteration rows are sent every `flush_iterations` iterations or `flush_seconds` seconds."""
+    Per-iteration rows are sent every `flush_iterations` iterations or `flush_seconds` seconds. A live
+    target (`live=True`) gets the state view at most once per flush, the newest (and at every split)."""
 
-    def __init__(self, stream, flush_iterations: float, flush_seconds: float) -> None:
+    def __init__(self, stream, flush_iterations: float, flush_seconds: float, live: bool = False) -> None:
         self.stream = stream
         self.flush_iterations, self.flush_seconds = flush_iterations, flush_seconds
+        self.live = live
         self.rows: dict[str, Rows] = {}
         self.scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
         self.pending = 0
         self.last_flush = time.monotonic()
+        self.canvas_keys: dict[str, tuple] = {}
+        self.images: dict[str, bytes] = {}
+        self.held_draw: dict | None = None  # live: the newest state view not sent yet
 
     def due(self) -> bool:
         return self.pending >= self.flush_iterations or time.monotonic() - self.last_flush >= self.flush_seconds
@@ -316,8 +322,8 @@ class RrdWriter:
         self._file: _Target | None = None
         self._live: _Target | None = None
         self._targets: list[_Target] = []
-        self._canvas_keys: dict[str, tuple] = {}
-        self._images: dict[str, bytes] = {}
+        self._t: _Target | None = None  # the target the frame being handled goes to
+        self._split_at = -1  # the iteration of the last split
         self._last_iteration = -1
         self._last_epoch = 0
         self.record_identity = ""  # which record the view shows (`recorders.mcap_reader.record_identity`)
@@ -325,7 +331,21 @@ class RrdWriter:
     # -- frames ----------------------------------------------------------------------------------
 
     def frame(self, kind: str, f: dict) -> None:
-        getattr(self, "_" + kind)(f)
+        """Each target handles each frame on its own (its own chunking and change tracking)."""
+        handle = getattr(self, "_" + kind)
+        if kind == "start":
+            self._open_targets(f)
+        if kind == "split":  # a held state view is drawn first, with the partition it was made for
+            for t in self._targets:
+                if t.held_draw is not None:
+                    self._t, (held, t.held_draw) = t, (t.held_draw, None)
+                    self._draw(held)
+        for t in self._targets:
+            self._t = t
+            if kind == "draw" and t.live and f["iteration"] != self._split_at:
+                t.held_draw = f  # sent at the target's next flush, unless a newer one replaces it
+                continue
+            handle(f)
 
     def _record(self, f: dict) -> None:
         self.record_identity = str(f["identity"])
@@ -395,25 +415,23 @@ class RrdWriter:
     def _at(self, iteration: int, epoch: int, search: int | None = None) -> None:
         times = {ITERATION: iteration, EPOCH: epoch} if search is None else {ITERATION: iteration, EPOCH: epoch,
                                                                              SEARCH: search}
-        for t in self._targets:
-            t.stream.at(**times)
+        self._t.stream.at(**times)
 
     def _log(self, entity: str, components: dict, *, static: bool = False) -> None:
-        for t in self._targets:
-            t.stream.log(entity, components, static=static)
+        self._t.stream.log(entity, components, static=static)
 
     def _buffer(self, entity: str, kind: str, times: tuple, **components) -> None:
-        for t in self._targets:
-            rows = t.rows.get(entity)
-            if rows is None or (rows.times and len(rows.times[0]) != len(times)):
-                if rows is not None:  # another index set: send what is there first
-                    self._send(t, entity, rows)
-                rows = t.rows[entity] = Rows(kind)
-            rows.add(times, **components)
+        t = self._t
+        rows = t.rows.get(entity)
+        if rows is None or (rows.times and len(rows.times[0]) != len(times)):
+            if rows is not None:  # another index set: send what is there first
+                self._send(t, entity, rows)
+            rows = t.rows[entity] = Rows(kind)
+        rows.add(times, **components)
 
     # -- start -----------------------------------------------------------------------------------
 
-    def _start(self, f: dict) -> None:
+    def _open_targets(self, f: dict) -> None:
         c = f["config"]
         self.dS, self.dA, self.axes = f["state_dim"], f["action_dim"], f["axes"]
         self.piecewise, self.family = f["policy_kind"] == "piecewise", f["base_family"]
@@ -427,8 +445,8 @@ class RrdWriter:
         config_json = json.dumps(c, sort_keys=True)
         rid = self.recording_id or str(
             uuid.uuid5(uuid.NAMESPACE_URL, "gaps-run:" + json.dumps([config_json, run_meta, versions], sort_keys=True)))
+        self.run_meta, self.versions = run_meta, versions
         app = application_id(c["env"], c["algo"])
-        blueprint = self._blueprint(f)
         if self._output is not None:
             # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
             # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
@@ -438,25 +456,28 @@ class RrdWriter:
         if self.live is not None:
             stream = rn.Stream(app, rid)
             stream.connect(self.live)
-            self._live = _Target(stream, math.inf, self.live_seconds)
+            self._live = _Target(stream, math.inf, self.live_seconds, live=True)
         self._targets = [t for t in (self._file, self._live) if t is not None]
-        for t in self._targets:
-            # make_active: a viewer that drew a frame of this recording before the blueprint arrived has
-            # already made its own layout for the application; only an active blueprint replaces it.
-            t.stream.send_blueprint(blueprint, make_active=True, make_default=True)
-            t.stream.send_recording_name(recording_name(c["env"], c["algo"], c["seed"]))
-            t.stream.send_property("run", rn.values(
-                "gaps.Run", env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
-                discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
-                params_per_region=f["params_per_region"], **run_meta))
-            # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
-            # setting's type never changes between runs.
-            t.stream.send_property("config", rn.values("gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
-                                                                         for k, v in c.items()}))
-            t.stream.send_property("split_test", rn.values("gaps.SplitTest", **f["split_test"]))
-            if versions:
-                t.stream.send_property("versions", rn.values("gaps.Versions", **{k.replace("-", "_"): v
-                                                                                 for k, v in versions.items()}))
+
+    def _start(self, f: dict) -> None:
+        c, t = f["config"], self._t
+        run_meta, versions = self.run_meta, self.versions
+        # make_active: a viewer that drew a frame of this recording before the blueprint arrived has
+        # already made its own layout for the application; only an active blueprint replaces it.
+        t.stream.send_blueprint(self._blueprint(f), make_active=True, make_default=True)
+        t.stream.send_recording_name(recording_name(c["env"], c["algo"], c["seed"]))
+        t.stream.send_property("run", rn.values(
+            "gaps.Run", env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
+            discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
+            params_per_region=f["params_per_region"], **run_meta))
+        # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
+        # setting's type never changes between runs.
+        t.stream.send_property("config", rn.values("gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
+                                                                     for k, v in c.items()}))
+        t.stream.send_property("split_test", rn.values("gaps.SplitTest", **f["split_test"]))
+        if versions:
+            t.stream.send_property("versions", rn.values("gaps.Versions", **{k.replace("-", "_"): v
+                                                                             for k, v in versions.items()}))
         for entity, (name, colour, width) in SERIES.items():
             self._log(entity, rn.series_lines(name, colour, width), static=True)
         for entity, (name, colour, size) in POINT_SERIES.items():
@@ -578,11 +599,11 @@ class RrdWriter:
             self._at(k, f["batch_epoch"])
             self._log("log", rn.text_log(
                 f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", "WARN"))
-        for t in self._targets:
-            t.scalars.append(row)
-            t.pending += 1
-            if t.due():
-                self._flush(t)
+        t = self._t
+        t.scalars.append(row)
+        t.pending += 1
+        if t.due():
+            self._flush(t)
 
     def _regions_now(self, f: dict):
         """(low, high, values (M, C)) of the policy in the frame, boxes clipped to the visited range."""
@@ -629,8 +650,8 @@ class RrdWriter:
         row = np.where((band % 2 == 0)[:, None], np.array(BAND_A[:3], np.uint8), np.array(BAND_B[:3], np.uint8))
         self._at(*when)
         key = row.tobytes()
-        if self._images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
-            self._images["policy/bands"] = key
+        if self._t.images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
+            self._t.images["policy/bands"] = key
             self._log("policy/bands", rn.image(np.ascontiguousarray(np.stack([row, row])), "RGB"))
         self._buffer("policy/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(x0, np.float64),
                      high=np.asarray(x1, np.float64), value=np.asarray(v, np.float64), region=np.asarray(order, np.int64))
@@ -663,8 +684,8 @@ class RrdWriter:
         self._log("state", rn.annotation_context([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
                                                   for m in range(len(v))]))
         key = ids.tobytes()
-        if self._images.get("state/fill") != key:
-            self._images["state/fill"] = key
+        if self._t.images.get("state/fill") != key:
+            self._t.images["state/fill"] = key
             self._log("state/fill", rn.segmentation_image(ids, 1.0))
         self._buffer("state/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(blo, np.float64),
                      high=np.asarray(bhi, np.float64), value=np.asarray(v, np.float64))
@@ -701,9 +722,9 @@ class RrdWriter:
     def _axes_rows(self, root: str, when, canvas: Canvas, xlabel: str, ylabel: str, yticks=None, xticks=None) -> None:
         """Frame, grid, ticks and labels of a canvas, logged only when its ranges or labels changed."""
         key = (canvas.key(), xlabel, ylabel)
-        if self._canvas_keys.get(root) == key:
+        if self._t.canvas_keys.get(root) == key:
             return
-        self._canvas_keys[root] = key
+        self._t.canvas_keys[root] = key
         strips, colours, pos, text = canvas.axes(xlabel, ylabel, yticks, xticks)
         self._buffer(f"{root}/axes/lines", "strips", when, points=np.concatenate(strips).astype(np.float32),
                      lengths=np.array([len(s) for s in strips]), colors=np.array(colours, np.uint8))
@@ -773,6 +794,7 @@ class RrdWriter:
                         (math.pi / 2, "pi/2"), (3 * math.pi / 4, "3pi/4"), (math.pi, "pi")])
 
     def _split(self, f: dict) -> None:
+        self._split_at = f["iteration"]
         self.boxes = (f["low"], f["high"])
         self._log_partition(f, f["iteration"], f["new_epoch"])
         self._log("log", rn.text_log(
@@ -788,8 +810,7 @@ class RrdWriter:
             high=f["high"].ravel()))
 
     def _finished(self, f: dict) -> None:
-        for t in self._targets:
-            self._flush(t)
+        self._flush(self._t)
         last = max(f["iterations"] - 1, 0)
         self._at(last, f["epoch"])
         reason = f["reason"]
@@ -808,6 +829,11 @@ class RrdWriter:
     # -- sending ---------------------------------------------------------------------------------
 
     def _flush(self, t: _Target) -> None:
+        if t.held_draw is not None:  # a live target: the newest state view, now
+            f, t.held_draw, active = t.held_draw, None, self._t
+            self._t = t
+            self._draw(f)
+            self._t = active
         if t.scalars:
             its = np.array([r[0] for r in t.scalars], np.int64)
             epochs = np.array([r[1] for r in t.scalars], np.int64)
@@ -903,13 +929,13 @@ class _NoPandas:
         return None
 
 
-def main() -> int:
-    """`python -m recorders.rerun_rrd`: frames on stdin -> the .rrd named by the first ("open") frame.
+def serve(fd: int) -> int:
+    """The writer process: frames from the pipe `fd` -> the .rrd named by the first ("open") frame.
 
-    A thread drains the pipe from the start (before the SDK is imported), so the training process
-    never blocks on it. Ctrl-C, SIGTERM and SIGHUP may go to the whole process group: the writer
-    ignores them and finishes when its input ends (the trainer closes it, or dies), so the file is
-    always written whole.
+    A thread drains the pipe from the start (before pyarrow and the SDK's core are loaded), so the
+    training process never blocks on it. Ctrl-C, SIGTERM and SIGHUP may go to the whole process
+    group: the writer ignores them and finishes when its input ends (the trainer closes it, or
+    dies), so the file is always written whole.
     """
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # sent to the whole group (a terminal, a batch scheduler) they
         if hasattr(signal, name):  # are the trainer's to handle; this writer finishes when its input ends
@@ -918,8 +944,9 @@ def main() -> int:
         os.nice(10)
     except (AttributeError, OSError):
         pass
-    sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
-    stream = _PipeReader(sys.stdin.fileno())
+    if not any(isinstance(f, _NoPandas) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
+    stream = _PipeReader(fd)
 
     frames: queue.SimpleQueue = queue.SimpleQueue()
 
@@ -933,7 +960,7 @@ def main() -> int:
     threading.Thread(target=parse, daemon=True).start()
     first = frames.get()
     if first is None or first[0] != "open":
-        print("rerun writer: no open frame on stdin", file=sys.stderr)
+        print("rerun writer: no open frame on its input", file=sys.stderr)
         return 2
     o = first[1]
     writer = RrdWriter(o.pop("path"), metadata=o.pop("metadata"), **o)
@@ -945,6 +972,6 @@ def main() -> int:
     return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # the writer process where it cannot be forked (`rerun_recorder._spawn_writer`)
     os.environ.setdefault("CI", "1")  # no usage analytics from a writer process
-    sys.exit(main())
+    sys.exit(serve(sys.stdin.fileno()))

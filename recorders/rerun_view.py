@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 from urllib.parse import quote
 
-from .mcap_reader import RecordingError, read_recording
+from .mcap_reader import Recording, RecordingError, read_recording, record_state
 from .rerun_recorder import RecordingExists, RerunRecorder, rerun_path_for
 
 DEFAULT_WEB_PORT = 9090
@@ -33,16 +33,17 @@ class ViewError(RuntimeError):
 
 
 def to_rerun(mcap_path: str | os.PathLike, out: str | os.PathLike | None = None, *, force: bool = False,
-             **recorder_options) -> Path:
+             recording: Recording | None = None, **recorder_options) -> Path:
     """Write the Rerun view of the record `mcap_path` to `out` (default: RUN.rrd next to it).
 
     Raises recorders.mcap_reader.RecordingError for an unreadable record and RecordingExists when
     `out` exists and not `force`. A record cut short (no footer) is converted up to its last
-    complete iteration.
+    complete iteration. `recording`: the record already read (`read_recording(mcap_path)`).
     """
-    recording = read_recording(mcap_path)
+    recording = recording if recording is not None else read_recording(mcap_path)
     out = Path(out) if out is not None else rerun_path_for(mcap_path)
-    recorder = RerunRecorder(out, force=force, metadata=recording.metadata, **recorder_options)
+    recorder = RerunRecorder(out, force=force, metadata=recording.metadata, record_identity=recording.identity,
+                             **recorder_options)
     try:
         for event in recording.events:
             recorder.record(event)
@@ -69,15 +70,37 @@ def rrd_is_complete(path: str | os.PathLike) -> bool:
         return False
 
 
-def stale_reason(rrd: Path, mcap: Path) -> str:
-    """Why `rrd` does not show the record `mcap` as it is now ("" when it does)."""
+def view_state(rrd: str | os.PathLike) -> tuple[str, int] | None:
+    """(record identity, iterations) a complete .rrd says it was built from (its `view` property), or
+    None when it does not say (a view written before views said so)."""
+    import rerun.chunk as rc  # noqa: PLC0415 - reading a .rrd back needs the SDK's reader
+
+    try:
+        chunks = rc.RrdReader(Path(rrd)).store().stream().filter(content="/__properties/view").to_chunks()
+    except (OSError, ValueError, RuntimeError):
+        return None
+    for chunk in chunks:
+        for row in chunk.to_record_batch().to_pylist():
+            record, iterations = row.get("gaps.View:record"), row.get("gaps.View:iterations")
+            if record and iterations:
+                return str(record[0]), int(iterations[0])
+    return None
+
+
+def stale_reason(rrd: Path, mcap: Path, state: tuple[str, int] | None = None) -> str:
+    """Why `rrd` does not show the record `mcap` as it is now ("" when it does): judged by content --
+    which record the view was built from and up to which iteration -- never by the files' times.
+    `state`: the record's (identity, complete iterations), if already known."""
     if not rrd_is_complete(rrd):
         return "is incomplete (cut short)"
-    try:
-        if mcap.stat().st_mtime_ns > rrd.stat().st_mtime_ns:
-            return "is older than the record"
-    except OSError:
-        pass
+    shown = view_state(rrd)
+    if shown is None:
+        return "does not say which record it shows (written by an older version)"
+    identity, iterations = state if state is not None else record_state(mcap)[:2]
+    if shown[0] != identity:
+        return f"was built from another record than {mcap}"
+    if shown[1] != iterations:
+        return f"shows {shown[1]} iterations; the record now holds {iterations}"
     return ""
 
 
@@ -110,15 +133,25 @@ def _record_of(path: Path) -> Path | None:
 def resolve_rrd(run: str | os.PathLike, scratch: str | os.PathLike | None = None, notes: list | None = None) -> Path:
     """The .rrd to show for RUN: RUN itself (.rrd), RUN.rrd next to RUN.mcap, or a conversion of RUN.mcap into `scratch`.
 
-    A .rrd that is incomplete (a crash) or older than its record (a run still going, cut short, or
-    resumed) is not shown: the view is rebuilt from the record instead, and `notes` says why.
+    A .rrd that shows its record as it is (the same record, every iteration) is shown as it is; one
+    that is incomplete (a crash), behind its record (a run still going, a resumed record) or built
+    from another record is not: the view is rebuilt from the record instead, and `notes` says why.
     """
     path = Path(run)
     mcap = _record_of(path if path.suffix != ".rrd" else path.with_suffix(""))
     candidates = [path] if path.suffix == ".rrd" else [rerun_path_for(path), Path(str(path) + ".rrd")]
+    recording = None
     for c in candidates:
         if c.is_file():
-            reason = stale_reason(c, mcap) if mcap is not None else ""
+            if mcap is None:
+                return c  # a .rrd without a record beside it: shown as it is
+            try:
+                identity, iterations, recording = record_state(mcap)
+            except RecordingError as e:  # the view may be all that is left to look at
+                if notes is not None:
+                    notes.append(f"{mcap} cannot be read ({e}); showing {c} as it is")
+                return c
+            reason = stale_reason(c, mcap, (identity, iterations))
             if not reason:
                 return c
             if scratch is None:
@@ -127,12 +160,10 @@ def resolve_rrd(run: str | os.PathLike, scratch: str | os.PathLike | None = None
                 notes.append(f"{c} {reason}; showing a view rebuilt from {mcap}")
             break
     if mcap is None:
-        if path.suffix == ".rrd" and path.is_file():
-            return path  # a .rrd without a record beside it: shown as it is
         raise ViewError(f"{run}: no such .rrd or .mcap file")
     if scratch is None:
         raise ViewError(f"{mcap} has no .rrd next to it (make one with `gaps replay to-rerun {mcap}`)")
-    return to_rerun(mcap, Path(scratch) / (mcap.stem + ".rrd"), force=True)
+    return to_rerun(mcap, Path(scratch) / (mcap.stem + ".rrd"), force=True, recording=recording)
 
 
 def has_display() -> bool:

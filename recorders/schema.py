@@ -128,6 +128,12 @@ REQUIRED_ITERATION_TOPICS = ("/iteration/scalars", "/iteration/gradient", "/iter
 NS_PER_ITERATION = 1_000_000_000
 
 
+def record_identity(start_unix_ns: int) -> str:
+    """Which record this is: the wall-clock time of its run's start (the `/run/wall_clock` "start"
+    message), which no other run shares and `gaps resume` copies unchanged into the continued record."""
+    return f"started {int(start_unix_ns)}"
+
+
 def log_time(iteration: int) -> int:
     """Deterministic MCAP log_time: 0 for the run's start, (k + 1) s for iteration k."""
     return (iteration + 1) * NS_PER_ITERATION

@@ -30,7 +30,8 @@ from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorde
 from recorders.output import check_name
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
 from recorders.mcap_reader import RecordingError
-from recorders.rerun_view import to_rerun, view
+from recorders.rerun_live import LiveViewer, follow
+from recorders.rerun_view import ViewError, has_display, stale_reason, to_rerun, view
 
 from ._startup import is_gaps_command
 from .calibrate import NULLS
@@ -197,6 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-record", action="store_true", help="train without writing a recording")
     rec.add_argument("--no-rerun", action="store_true", help="do not write PATH.rrd, the Rerun view of the run "
                      "(see docs/rerun.md); the MCAP record is written either way")
+    live = train_p.add_argument_group("watching the run live (docs/rerun.md)")
+    watch = live.add_mutually_exclusive_group()
+    watch.add_argument("--live", action="store_true", help="open the native Rerun viewer and stream every iteration "
+                       "to it as it happens (needs a display; the .rrd is written as usual)")
+    watch.add_argument("--live-web", action="store_true", help="serve the web viewer on 127.0.0.1, print its URL and "
+                       "stream the run to it; it keeps serving after the run until Ctrl-C")
     train_p.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     resume = sub.add_parser(
         "resume", help="continue a run from its record (cut by a crash, Ctrl-C or a full disk), exactly",
@@ -237,6 +244,11 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
     view.add_argument("--port", type=int, help="web viewer port (default: 9090, or a free one)")
     view.add_argument("--data-port", type=int, help="port that serves the .rrd file to the page (default: 9091, or a free one)")
+    view.add_argument("--follow", action="store_true", help="follow RUN.mcap while another process writes it (gaps "
+                      "train, resume, a sweep's worker): stream it from its start, each iteration once it is complete "
+                      "in the record, and keep the view when the writer ends or dies; Ctrl-C stops")
+    view.add_argument("--grpc-port", type=int, help="with --follow: port of the viewer's gRPC server (default: 9876, "
+                      "or a free one)")
     return parser
 
 
@@ -534,6 +546,8 @@ def _resume(args: argparse.Namespace) -> int:
                 res.abandon()  # (the copy is removed; the original stays, or was replaced by a complete copy)
                 raise
     except NothingToResume as e:
+        if not args.no_rerun:  # the record is complete; its view may not be (a resume killed while rebuilding it)
+            _update_view(Path(args.run))
         print(f"gaps resume: {e}")
         return 0
     except (ResumeError, RecordingError, RecordingExists) as e:
@@ -570,6 +584,42 @@ def _resume(args: argparse.Namespace) -> int:
         else:
             print(f"  rerun view (rebuilt from the record): {rrd}")
     return code
+
+
+def _update_view(mcap: Path) -> None:
+    """Rebuild RUN.rrd from the record unless it already shows this record, every iteration of it."""
+    rrd = rerun_path_for(mcap)
+    try:
+        reason = stale_reason(rrd, mcap) if rrd.is_file() else "is missing"
+        if not reason:
+            return
+        to_rerun(mcap, rrd, force=True)
+    except (OSError, RecordingError) as e:
+        print(f"gaps resume: warning: {rrd} was not brought up to date ({getattr(e, 'strerror', None) or e}); "
+              f"rebuild it with gaps replay to-rerun {mcap} --force", file=sys.stderr)
+    else:
+        print(f"  rerun view: {rrd} {reason}; rebuilt from the record")
+
+
+def _view(args: argparse.Namespace) -> int:
+    if not args.follow:
+        return view(args.run, web=args.web, web_port=args.port, data_port=args.data_port)
+    run = Path(args.run)
+    mcap = run if run.suffix == ".mcap" else run.with_suffix(".mcap") if run.suffix == ".rrd" else \
+        run.with_name(run.name + ".mcap")
+    try:
+        viewer = LiveViewer(web=args.web, web_port=args.port, grpc_port=args.grpc_port)
+    except ViewError as e:
+        hint = "; use --web to serve the web viewer" if not args.web and not has_display() else ""
+        print(f"gaps view: error: {e}{hint}", file=sys.stderr)
+        return 2
+    if viewer.web:
+        print(f"gaps view: live view on 127.0.0.1: open {viewer.page}  (Ctrl-C stops)", file=sys.stderr, flush=True)
+    try:
+        with _StopOnSignal():
+            return follow(mcap, viewer)
+    finally:
+        viewer.stop()
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -707,9 +757,9 @@ def _train(args: argparse.Namespace) -> int:
         print(f"gaps train: error: {e} (see gaps train --help)", file=sys.stderr)
         return 2
     printer = ProgressPrinter(quiet=args.quiet)
-    sinks, rrd_path = [], None
+    sinks, rrd_path, viewer, record = [], None, None, None
+    command_line = ["gaps", *sys.argv[1:]]
     if path is not None:
-        command_line = ["gaps", *sys.argv[1:]]
         targets = [path] if args.no_rerun else [path, rerun_path_for(path)]
         for target in targets:  # check everything before anything is created or truncated
             if target.is_dir():
@@ -718,24 +768,74 @@ def _train(args: argparse.Namespace) -> int:
             if target.exists() and not args.force:
                 print(f"gaps train: error: {target} exists; refusing to overwrite it (use --force)", file=sys.stderr)
                 return 2
-        try:
-            sinks.append(McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
-                                      record_batches=args.record_batches, compression=args.compression,
-                                      command_line=command_line, fsync=args.fsync))
-            if not args.no_rerun:
-                rrd_path = rerun_path_for(path)
-                # background: the .rrd is written by a child process, on the other core
-                sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line, background=True))
-        except OSError as e:  # exists, busy, not permitted ...: nothing was created (existing files untouched)
-            for sink in sinks:
-                sink.discard()
-            message = str(e) if isinstance(e, (RecordingExists, RecordingWriteError)) else \
-                f"cannot write {e.filename or path}: {e.strerror}"
-            print(f"gaps train: error: {message}", file=sys.stderr)
-            return WRITE_FAILED if isinstance(e, RecordingWriteError) else 2  # a full disk is not a bad flag
+    try:
+        if path is not None:
+            record = McapRecorder(path, force=args.force, record_dtype=args.record_dtype,
+                                  record_batches=args.record_batches, compression=args.compression,
+                                  command_line=command_line, fsync=args.fsync)
+            sinks.append(record)
+        if args.live or args.live_web:
+            viewer = LiveViewer(web=args.live_web)
+        if (path is not None and not args.no_rerun) or viewer is not None:
+            rrd_path = rerun_path_for(path) if path is not None and not args.no_rerun else None
+            # background: the .rrd is written by a child process, on the other core; it says which record
+            # it shows (the record's recorder comes first, so its identity is known at the run's start)
+            sinks.append(RerunRecorder(rrd_path, force=args.force, command_line=command_line, background=True,
+                                       record_identity=(lambda: record.identity) if record is not None else None,
+                                       live=viewer.url if viewer is not None else None))
+    except (OSError, ViewError) as e:  # exists, busy, not permitted, no viewer ...: nothing was created
+        for sink in sinks:
+            sink.discard()
+        if isinstance(e, ViewError):
+            hint = "; use --live-web to watch in a browser" if args.live and not has_display() else ""
+            print(f"gaps train: error: --live: {e}{hint}", file=sys.stderr)
+            return 2
+        message = str(e) if isinstance(e, (RecordingExists, RecordingWriteError)) else \
+            f"cannot write {e.filename or path}: {e.strerror}"
+        print(f"gaps train: error: {message}", file=sys.stderr)
+        return WRITE_FAILED if isinstance(e, RecordingWriteError) else 2  # a full disk is not a bad flag
+    if path is not None:
         also = f" (view: {rrd_path})" if rrd_path else ""
         print(f"gaps train: recording to {path}{also}", file=sys.stderr)
-    return _run_training("gaps train", config, sinks, printer, path, rrd_path)
+    if viewer is not None:
+        where = f"open {viewer.page}" if viewer.web else "in the Rerun viewer"
+        print(f"gaps train: streaming live on 127.0.0.1: {where}", file=sys.stderr, flush=True)
+    code = 130
+    try:
+        code = _run_training("gaps train", config, sinks, printer, path, rrd_path)
+    finally:
+        if viewer is not None and viewer.web:
+            code = _serve_until_interrupted(viewer, code)
+    return code
+
+
+def _serve_until_interrupted(viewer, code: int) -> int:
+    """After the run: the web viewer keeps the live view until Ctrl-C."""
+    print(f"gaps train: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)
+    with _StopOnSignal():
+        try:
+            while viewer.running():
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            print("", file=sys.stderr)
+        finally:
+            viewer.stop()
+    return code
+
+
+class _StopOnSignal:
+    """SIGTERM and SIGHUP stop like Ctrl-C (the servers are then stopped, not left behind)."""
+
+    def __enter__(self):
+        def stop(signum, frame):
+            raise KeyboardInterrupt
+
+        self._previous = {sig: signal.signal(sig, stop) for sig in StopRequest.SIGNALS if sig != signal.SIGINT}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
 
 def _run_training(command: str, config: Config, sinks: list, printer: ProgressPrinter, path: Path | None,
@@ -793,7 +893,7 @@ def _run_training(command: str, config: Config, sinks: list, printer: ProgressPr
 
 COMMANDS = {"train": _train, "resume": _resume, "sweep": _sweep, "report": _report, "reproduce": _reproduce,
             "envs": lambda args: _envs(),
-            "view": lambda args: view(args.run, web=args.web, web_port=args.port, data_port=args.data_port),
+            "view": lambda args: _view(args),
             "replay": run_command}
 
 

@@ -269,11 +269,13 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
             except ResumeError as e:  # damaged, foreign, diverged ...: never replaced unless forced
                 raise SweepError(f"{e}; the file is left as it is (--force re-runs it)") from None
         if state == "missing":
-            sinks = [McapRecorder(path, force=True, record_dtype=opts.record_dtype, compression=opts.compression,
-                                  record_batches=opts.record_batches, command_line=command_line)]
+            record = McapRecorder(path, force=True, record_dtype=opts.record_dtype, compression=opts.compression,
+                                  record_batches=opts.record_batches, command_line=command_line)
+            sinks = [record]
             try:
                 if opts.rerun:
-                    sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line))
+                    sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line,
+                                               record_identity=lambda: record.identity))
                 t_train = time.monotonic()
                 fresh = train(config, Tee(*sinks, StopWhenSet(stop, parent)))
                 t_train = time.monotonic() - t_train

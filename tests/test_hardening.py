@@ -320,12 +320,12 @@ def test_to_rerun_on_a_full_disk_writes_nothing_and_says_so(tmp_path):
 
 
 def test_a_rerun_flush_that_times_out_writes_nothing(tmp_path, monkeypatch):
-    import rerun
+    from recorders import rerun_native
 
-    def stuck(self, *, flush=True, flush_timeout_sec=float("inf")):
-        raise RuntimeError(f"flush timed out after {flush_timeout_sec} s")
+    def stuck(self, *, flush=True, timeout=float("inf")):
+        raise RuntimeError(f"flush timed out after {timeout} s")
 
-    monkeypatch.setattr(rerun.BinaryStream, "read", stuck)
+    monkeypatch.setattr(rerun_native.Stream, "read", stuck)
     with pytest.raises(OSError) as info:
         to_rerun(SAMPLE, tmp_path / "v.rrd")
     assert info.value.errno == errno.ETIMEDOUT and "nothing was written" in info.value.strerror
@@ -508,20 +508,34 @@ def test_after_kill_9_the_view_is_complete_or_rebuilt(tmp_path):
     assert rebuilt.parent == scratch and rrd_is_complete(rebuilt)
 
 
-def test_a_stale_or_incomplete_view_is_not_shown(tmp_path):
+def test_a_view_is_current_by_content_not_by_mtime(tmp_path):
     mcap, rrd = tmp_path / "v.mcap", tmp_path / "v.rrd"
     shutil.copy(SAMPLE, mcap)
     to_rerun(mcap, rrd)
-    assert resolve_rrd(mcap, tmp_path) == rrd and resolve_rrd(rrd, tmp_path) == rrd
-    os.utime(mcap, ns=(time.time_ns(), rrd.stat().st_mtime_ns + 10**9))  # the record changed after the view
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     notes: list[str] = []
-    assert resolve_rrd(rrd, scratch, notes).parent == scratch and "older than the record" in notes[0]
+    assert resolve_rrd(mcap, scratch, notes) == rrd and resolve_rrd(rrd, scratch, notes) == rrd and not notes
+    os.utime(mcap, ns=(time.time_ns(), rrd.stat().st_mtime_ns + 10**9))  # a newer record file, the same content
+    assert resolve_rrd(rrd, scratch, notes) == rrd and not notes
+    # behind: a view of the record's first iterations (a resume killed while rebuilding it)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(SAMPLE.read_bytes()[: SAMPLE.stat().st_size // 2])
+    n = len(read_recording(cut).iterations)
+    to_rerun(cut, rrd, force=True)
+    assert resolve_rrd(rrd, scratch, notes).parent == scratch
+    assert f"shows {n} iterations; the record now holds 30" in notes[-1]
+    assert len(read_recording(mcap).iterations) == 30
+    # from another record (another run into the same name): rebuilt, whatever the times say
+    other = tmp_path / "other.mcap"
+    rec = McapRecorder(other)
+    train(Config(env="lqr1d", algo="gaps", iterations=30, seed=0), rec)
+    rec.close()
+    to_rerun(other, rrd, force=True)
+    os.utime(rrd, ns=(time.time_ns(), mcap.stat().st_mtime_ns + 10**9))
+    assert resolve_rrd(mcap, scratch, notes).parent == scratch and "another record" in notes[-1]
     rrd.write_bytes(rrd.read_bytes()[:-100])  # cut short
-    os.utime(mcap, ns=(0, 0))
-    notes.clear()
-    assert resolve_rrd(mcap, scratch, notes).parent == scratch and "incomplete" in notes[0]
+    assert resolve_rrd(mcap, scratch, notes).parent == scratch and "incomplete" in notes[-1]
 
 
 # -- 12. diff, chunking, fsync -------------------------------------------------------------------

@@ -38,9 +38,10 @@ CLI_ENV = {**os.environ, "CI": "1"}
 def run(folder: Path, name: str, background: bool = True, **config):
     """A small run written to NAME.mcap and NAME.rrd through one Tee, as `gaps train` does (the .rrd by a child process)."""
     mcap, rrd = folder / f"{name}.mcap", folder / f"{name}.rrd"
-    result = train(Config(seed=0, **config), Tee(McapRecorder(mcap, command_line=COMMAND),
-                                                 RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None,
-                                                               background=background)))
+    record = McapRecorder(mcap, command_line=COMMAND)
+    result = train(Config(seed=0, **config), Tee(record, RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None,
+                                                                       background=background,
+                                                                       record_identity=lambda: record.identity)))
     return result, mcap, rrd
 
 
@@ -395,7 +396,7 @@ def test_a_failing_background_writer_does_not_stop_training(tmp_path, monkeypatc
         return module._Child(subprocess.Popen([sys.executable, "-c", "import sys; print('no rerun here', file=sys.stderr); sys.exit(3)"],
                                               stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
 
-    monkeypatch.setattr(module, "_spawn_writer", broken)
+    monkeypatch.setattr(module, "_start_writer", broken)
     recorder = RerunRecorder(tmp_path / "x.rrd", metadata={}, background=True)
     result = train(Config(env="lqr1d", algo="gaps", iterations=30, seed=0), recorder)
     recorder.close()
