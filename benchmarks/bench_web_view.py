@@ -18,6 +18,7 @@ and exits 0. Without --rrd it records lqr1d GAPS (seed 0) with `gaps train` firs
 from __future__ import annotations
 
 import argparse
+import http.server
 import json
 import os
 import shutil
@@ -25,8 +26,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 os.environ.setdefault("CI", "1")  # the rerun executable sends no usage analytics when CI is set
 
@@ -35,6 +38,68 @@ from recorders.rerun_view import _free_port, data_url, serve_rrd, web_command, w
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "benchmarks" / "web_screenshot.mjs"
 GAPS = [sys.executable, "-m", "replay.cli"]
+
+
+def ocr_missing() -> str:
+    """Why a screenshot cannot be read here ('' when it can)."""
+    if not shutil.which("tesseract"):
+        return "no tesseract (apt-get install tesseract-ocr)"
+    try:
+        import PIL  # noqa: F401, PLC0415 - (installed with matplotlib)
+    except ImportError:
+        return "no Pillow"
+    return ""
+
+
+def ocr(png: Path) -> str:
+    """The text tesseract reads in a screenshot, enlarged 2x first (it reads the viewer's small type then)."""
+    from PIL import Image  # noqa: PLC0415
+
+    big = Path(str(png) + ".2x.png")
+    with Image.open(png) as im:
+        im.resize((im.width * 2, im.height * 2), Image.LANCZOS).save(big)
+    try:
+        done = subprocess.run(["tesseract", str(big), "-"], capture_output=True, text=True, timeout=300)
+    finally:
+        big.unlink(missing_ok=True)
+    return done.stdout
+
+
+class _StalledHandler(http.server.BaseHTTPRequestHandler):
+    """Serves one .rrd, pausing after its first `stall_after` bytes (a slow network, a slow disk)."""
+
+    rrd: Path
+    name: str
+    stall_after: int
+    stall_seconds: float
+
+    def do_GET(self) -> None:  # noqa: N802
+        if self.path.split("?")[0] != "/" + self.name:
+            self.send_error(404)
+            return
+        data = self.rrd.read_bytes()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Access-Control-Allow-Origin", "*")
+        self.end_headers()
+        self.wfile.write(data[:self.stall_after])
+        self.wfile.flush()
+        time.sleep(self.stall_seconds)
+        self.wfile.write(data[self.stall_after:])
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+def serve_stalled(rrd: Path, port: int, stall_after: int, stall_seconds: float) -> http.server.ThreadingHTTPServer:
+    """As `recorders.rerun_view.serve_rrd`, but the response pauses after `stall_after` bytes: the viewer
+    then has the recording's start, and draws frames of it, before the rest (the blueprint) arrives."""
+    handler = type("Handler", (_StalledHandler,), {"rrd": Path(rrd), "name": quote(Path(rrd).name),
+                                                   "stall_after": stall_after, "stall_seconds": stall_seconds})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
 
 
 def tools_missing() -> str:
@@ -53,23 +118,33 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def screenshot_page(page: str, out_png: Path, *, width: int = 1600, height: int = 1000, settle: float = 5.0,
+                    again: float | None = None, out2: Path | None = None, live: bool = False, timeout: float = 180,
+                    data: str | None = None, when: int | None = None) -> dict:
+    """Headless Chromium on `page` (benchmarks/web_screenshot.mjs); its JSON line."""
+    done = subprocess.run(["node", str(SCRIPT), page, str(out_png), "--width", str(width), "--height", str(height),
+                           "--timeout", str(timeout), "--settle", str(settle), *(["--data", data] if data else []),
+                           *(["--time", str(when)] if when is not None else []),
+                           *(["--again", str(again), "--out2", str(out2)] if again is not None else []),
+                           *(["--live", "1"] if live else [])],
+                          capture_output=True, text=True, timeout=2 * timeout + (again or 0) + 120)
+    if done.returncode != 0:
+        raise RuntimeError(f"web_screenshot.mjs failed: {done.stderr.strip()[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def open_in_browser(rrd: Path, out_png: Path, when: int | None = None, width: int = 1600, height: int = 1000,
-                    idle_seconds: float = 5.0, settle: float = 5.0) -> dict:
-    """Serve `rrd` as `gaps view --web` does, open it in headless Chromium, screenshot; timings and server CPU."""
+                    idle_seconds: float = 5.0, settle: float = 5.0, stall: tuple[int, float] | None = None) -> dict:
+    """Serve `rrd` as `gaps view --web` does, open it in headless Chromium, screenshot; timings and server CPU.
+    stall: (bytes, seconds): the file's response pauses after its first bytes (`serve_stalled`)."""
     wp, dp = _free_port(0), _free_port(0)
-    server = serve_rrd(rrd, dp)
+    server = serve_rrd(rrd, dp) if stall is None else serve_stalled(rrd, dp, *stall)
     data = data_url(rrd, dp)
     page = web_url(wp, data)
     viewer = subprocess.Popen(web_command(wp, data), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)  # the static server is up well within this
-        done = subprocess.run(["node", str(SCRIPT), page, str(out_png), "--data", data, "--width", str(width),
-                               "--height", str(height), "--timeout", "180", "--settle", str(settle),
-                               *(["--time", str(when)] if when is not None else [])],
-                              capture_output=True, text=True, timeout=420)
-        if done.returncode != 0:
-            raise RuntimeError(f"web_screenshot.mjs failed: {done.stderr.strip()[-2000:]}")
-        result = json.loads(done.stdout.strip().splitlines()[-1])
+        result = screenshot_page(page, out_png, width=width, height=height, settle=settle, data=data, when=when)
         # Idle once the data are sent: CPU of both servers over idle_seconds after the page has closed
         # (the page is closed when the script returns, as a browser tab left open would not change it).
         c0, p0 = cpu_seconds(viewer.pid), time.process_time()

@@ -4,6 +4,9 @@
 //
 //   node benchmarks/web_screenshot.mjs PAGE_URL OUT.png [--data DATA_URL] [--width 1600] [--height 1000] [--timeout 90]
 //                                      [--settle 5] [--time K]   (K: scrub the time cursor to iteration K after drawing)
+//                                      [--again S --out2 OUT2.png]  (a second screenshot of the same page S seconds later)
+//                                      [--live 1]  (a page that keeps changing: no waiting for it to settle; the
+//                                                   screenshot is taken --settle seconds after the canvas shows)
 //
 // Prints one JSON line, times in seconds since navigation start:
 //   load_event_s      the page's load event
@@ -28,10 +31,11 @@ if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run
 const puppeteer = createRequire(import.meta.url)(found);
 
 const [url, out, ...rest] = process.argv.slice(2);
-const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null };
+const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null, again: null, out2: null,
+              live: 0 };
 for (let i = 0; i < rest.length; i += 2) {
   const key = rest[i].replace(/^--/, "");
-  opt[key] = key === "data" ? rest[i + 1] : Number(rest[i + 1]);
+  opt[key] = key === "data" || key === "out2" ? rest[i + 1] : Number(rest[i + 1]);
 }
 
 const browser = await puppeteer.launch({
@@ -76,6 +80,7 @@ try {
     if (canvas === null && await page.evaluate(() => document.getElementById("the_canvas_id")?.classList.contains("visible"))) {
       canvas = performance.now();
     }
+    if (canvas !== null && opt.live) break;
     if (canvas === null || dataEnd === null) continue;
     // page clock -> this process's clock: both are monotonic; measure the offset now
     const [pageNow, last, n] = await page.evaluate(() => [performance.now(), window.__frames.last, window.__frames.n]);
@@ -104,7 +109,7 @@ try {
   }
   // The picture is final when two screenshots 1 s apart are the same: stable_s is the first of them.
   let stable = null, previous = await page.screenshot({ encoding: "base64" }), previousAt = performance.now();
-  while (performance.now() < deadline) {
+  while (!opt.live && performance.now() < deadline) {
     await new Promise((r) => setTimeout(r, 1000));
     const shot = await page.screenshot({ encoding: "base64" });
     if (shot === previous) { stable = previousAt; break; }
@@ -115,9 +120,16 @@ try {
   await new Promise((r) => setTimeout(r, opt.settle * 1000));
   const second = await page.screenshot({ encoding: "base64" });
   fs.writeFileSync(out, Buffer.from(second, "base64"));
+  let againAt = null;
+  if (opt.again !== null && opt.out2) {
+    const at = performance.now();
+    await new Promise((r) => setTimeout(r, opt.again * 1000));
+    fs.writeFileSync(opt.out2, Buffer.from(await page.screenshot({ encoding: "base64" }), "base64"));
+    againAt = Math.round(performance.now() - at) / 1000;
+  }
   console.log(JSON.stringify({ load_event_s: s(loadEvent), canvas_s: s(canvas), data_received_s: s(dataEnd),
                                data_bytes: dataBytes, drawn_s: s(drawn), frames, stable_s: s(stable),
-                               changed_after_stable: first !== second,
+                               changed_after_stable: first !== second, again_after_s: againAt,
                                console_errors: errors.slice(0, 5) }));
 } finally {
   await browser.close();

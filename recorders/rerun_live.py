@@ -110,8 +110,10 @@ STALL_SECONDS = 10.0  # a record that grows no more for this long, with no write
 
 
 def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: float = 0.2,
-           progress_seconds: float = 10.0, stop_after: float | None = None) -> int:
-    """Stream the record `mcap` to `viewer` as it grows, until Ctrl-C (or `stop_after` seconds). Returns an exit code."""
+           progress_seconds: float = 10.0, stop_after: float | None = None, stall_seconds: float = STALL_SECONDS,
+           until_finished: bool = False) -> int:
+    """Stream the record `mcap` to `viewer` as it grows, until Ctrl-C (or `stop_after` seconds, or with
+    `until_finished` once the run has finished or its writer ended). Returns an exit code."""
     stream = sys.stderr if stream is None else stream
 
     def say(text: str) -> None:
@@ -150,13 +152,15 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
                 if isinstance(e, RunFinished):
                     say(f"the run finished ({e.reason}) after {e.iterations} iterations; the view stays (Ctrl-C stops)")
                     said_end = True
+            if said_end and until_finished:
+                return 0
             now = time.monotonic()
             if events:
                 last_growth = now
             if any(isinstance(e, IterationDone) for e in events) and now - last_progress >= progress_seconds:
                 last_progress = now
                 say(f"{follower.iterations} iterations streamed")
-            if not said_end and writer is not None and not events and now - last_growth >= STALL_SECONDS \
+            if not said_end and writer is not None and not events and now - last_growth >= stall_seconds \
                     and follower.writer_alive() is False and not follower.finished:
                 say(f"{path} stopped after {follower.iterations} complete iterations, without its end, and no process "
                     "holds it: its writer ended (killed or crashed). The view stays; still watching the file "

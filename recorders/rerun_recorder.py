@@ -369,8 +369,11 @@ class _Child:
 
 
 def _start_writer() -> _Child:
-    """The writer process: a fork of this one where that is safe (Linux), else a new interpreter."""
-    if sys.platform.startswith("linux") and hasattr(os, "fork"):
+    """The writer process: a fork of this one where that is safe, else a new interpreter.
+
+    Safe: on Linux, and while this process has not loaded the SDK's native core itself (an in-process
+    writer, `gaps replay to-rerun`): that core keeps threads and runtimes that a fork does not copy."""
+    if sys.platform.startswith("linux") and hasattr(os, "fork") and "rerun_bindings" not in sys.modules:
         return _fork_writer()
     return _spawn_writer()
 

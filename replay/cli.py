@@ -131,7 +131,7 @@ def _add_sweep_parser(sub) -> None:
     p.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster: auto or HOST:PORT (default: start "
                    "a local instance)")
     p.add_argument("--force", action="store_true", help="re-run records that exist, also those with other settings")
-    _add_sweep_recording_flags(p)
+    _add_sweep_recording_flags(p, live=True)
     _add_config_flags(p.add_argument_group("settings of every run (as gaps train)"), skip=("env", "algo", "seed"))
 
 
@@ -166,10 +166,14 @@ def _refuse_seed(args) -> None:
                          f"alone: --seeds {args.seed}-{args.seed}")
 
 
-def _add_sweep_recording_flags(p) -> None:
+def _add_sweep_recording_flags(p, live: bool = False) -> None:
     rec = p.add_argument_group("recording")
     _add_record_format_flags(rec)
     rec.add_argument("--no-rerun", action="store_true", help="do not write the Rerun views (.rrd)")
+    if live:
+        p.add_argument("--live-web", action="store_true", help="serve the web viewer on 127.0.0.1 and stream every run "
+                       "to it, one recording per run (env/algo/seed); runs on other machines of a Ray cluster cannot "
+                       "reach it. It keeps serving after the sweep until Ctrl-C")
     p.add_argument("--quiet", action="store_true", help="no progress, only errors")
 
 
@@ -630,9 +634,22 @@ def _sweep(args: argparse.Namespace) -> int:
         out = parse_out(args.out)
         settings = {f.name: getattr(args, f.name) for f in fields(Config) if f.name not in ("env", "algo", "seed")}
         specs = plan(envs, algos, seeds, settings, out)
-        options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun)
-        result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
-                       options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
+        viewer = None
+        if args.live_web:
+            try:
+                viewer = LiveViewer(web=True)
+            except ViewError as e:
+                raise SweepError(f"--live-web: {e}") from None
+            print(f"gaps sweep: live view of every run on 127.0.0.1: open {viewer.page}", file=sys.stderr, flush=True)
+        options = RecordOptions(args.record_batches, args.record_dtype, args.compression, not args.no_rerun,
+                                live=viewer.url if viewer is not None else None)
+        try:
+            result = sweep(specs, out, workers=args.workers, executor=args.executor, ray_address=args.ray_address,
+                           options=options, force=args.force, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
+        except BaseException:
+            if viewer is not None:
+                viewer.stop()
+            raise
     except SweepError as e:
         print(f"gaps sweep: error: {e}", file=sys.stderr)
         return 2
@@ -643,7 +660,10 @@ def _sweep(args: argparse.Namespace) -> int:
           file=sys.stderr)
     for r in result.failed:
         print(f"  failed: {r.spec.path.name}: {r.error}", file=sys.stderr)
-    return 130 if result.interrupted else (1 if result.failed else 0)
+    code = 130 if result.interrupted else (1 if result.failed else 0)
+    if viewer is not None:
+        code = _serve_until_interrupted(viewer, code, "gaps sweep")
+    return code
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -809,9 +829,9 @@ def _train(args: argparse.Namespace) -> int:
     return code
 
 
-def _serve_until_interrupted(viewer, code: int) -> int:
+def _serve_until_interrupted(viewer, code: int, command: str = "gaps train") -> int:
     """After the run: the web viewer keeps the live view until Ctrl-C."""
-    print(f"gaps train: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)
+    print(f"{command}: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)
     with _StopOnSignal():
         try:
             while viewer.running():

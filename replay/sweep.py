@@ -40,7 +40,7 @@ from gaps.envs import MUJOCO_ENVS
 from gaps.events import IterationDone, ListRecorder, Tee
 from gaps.train import train
 from recorders import codec
-from recorders.mcap_reader import RecordingError
+from recorders.mcap_reader import RecordingError, read_recording
 from recorders.mcap_recorder import RECORD_DTYPES, McapRecorder
 from recorders.schema import log_time
 from recorders.rerun_recorder import RerunRecorder, rerun_path_for
@@ -108,6 +108,7 @@ class RecordOptions:
     record_dtype: str = "float64"
     compression: str = "zstd"
     rerun: bool = True
+    live: str | None = None  # a viewer's gRPC URL every run streams to (`gaps sweep --live-web`; not a record setting)
 
 
 @dataclass(frozen=True)
@@ -255,11 +256,15 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
                 res = prepare_resume(path, command_line=command_line)
                 res.publish()
                 outcome["resumed"] = True
+                live = _live_view_of_prefix(path, opts.live, command_line) if opts.live else None
                 try:
-                    train(res.config, Tee(res.recorder, StopWhenSet(stop, parent)), start=res.state)
+                    train(res.config, Tee(res.recorder, *([live] if live else []), StopWhenSet(stop, parent)),
+                          start=res.state)
                 finally:
                     res.recorder.close()
                     res.release()
+                    if live is not None:
+                        live.close()
                 if opts.rerun:
                     to_rerun(path, force=True)
             except NothingToResume:
@@ -273,9 +278,10 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
                                   record_batches=opts.record_batches, command_line=command_line)
             sinks = [record]
             try:
-                if opts.rerun:
-                    sinks.append(RerunRecorder(rerun_path_for(path), force=True, command_line=command_line,
-                                               record_identity=lambda: record.identity))
+                if opts.rerun or opts.live:
+                    sinks.append(RerunRecorder(rerun_path_for(path) if opts.rerun else None, force=True,
+                                               command_line=command_line, record_identity=lambda: record.identity,
+                                               live=opts.live))
                 t_train = time.monotonic()
                 fresh = train(config, Tee(*sinks, StopWhenSet(stop, parent)))
                 t_train = time.monotonic() - t_train
@@ -305,6 +311,15 @@ def run_one(spec: dict, options: dict, command_line: list[str], force: bool = Fa
         marker.unlink(missing_ok=True)
     outcome["worker_wall_s"] = time.monotonic() - t0
     return outcome
+
+
+def _live_view_of_prefix(path: Path, live: str, command_line: list[str]) -> RerunRecorder:
+    """A live view of a run being continued: the iterations its record holds are streamed first."""
+    recording = read_recording(path)
+    view = RerunRecorder(None, metadata=recording.metadata, live=live, command_line=command_line)
+    for event in recording.events:
+        view.record(event)
+    return view
 
 
 def _recorded(path: Path, outcome: dict) -> None:
@@ -512,7 +527,7 @@ class SweepFile:
     def __init__(self, out: Path, command_line: list[str], executor: str, workers: int, options: RecordOptions) -> None:
         self.path = out / SWEEP_FILE
         self.head = {"command_line": " ".join(command_line), "created_unix": time.time(), "executor": executor,
-                     "workers": workers, "record_options": asdict(options)}
+                     "workers": workers, "record_options": {k: v for k, v in asdict(options).items() if k != "live"}}
         self.earlier: list[dict] = []
         try:
             previous = json.loads(self.path.read_text())
