@@ -179,6 +179,70 @@ def screenshots(folder: Path, target: Path) -> None:
                   f"later: {r['changed_after_stable']})")
 
 
+DRAW_RUNS = {"lqr1d": ["--env", "lqr1d"],  # issue 20's two: lqr2d with these is the heaviest default view
+             "lqr2d": ["--env", "lqr2d", "--expansion-retries", "100", "--max-epoch-iterations", "50"]}
+DRAW_SCRIPT = REPO / "benchmarks" / "web_draw_cost.mjs"
+
+
+def empty_like(rrd: Path, mcap: Path, out: Path) -> Path:
+    """A recording with the same views (the run's start: blueprint, properties) and no data."""
+    from recorders.mcap_reader import read_recording  # noqa: PLC0415
+    from recorders.rerun_recorder import RerunRecorder  # noqa: PLC0415
+
+    recording = read_recording(mcap)
+    recorder = RerunRecorder(out, metadata=recording.metadata, force=True)
+    recorder.record(recording.events[0])  # RunStarted
+    recorder.close()
+    return out
+
+
+def draw_cost(folder: Path, iterations: int, repeats: int, frames: int) -> None:
+    """Per-frame cost of each run's view against an empty recording with the same views, in one browser session."""
+    runs = {}
+    for name, flags in DRAW_RUNS.items():
+        (folder / name).mkdir()
+        out = folder / name / "run"
+        subprocess.run([*GAPS, "train", "--algo", "gaps", "--iterations", str(iterations), "--seed", "0", "--quiet",
+                        "--force", "--out", str(out), *flags], check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+        rrd = out.with_suffix(".rrd")
+        runs[name] = (empty_like(rrd, out.with_suffix(".mcap"), folder / name / "empty.rrd"), rrd)
+    servers, pages = [], {}
+    wp = _free_port(0)
+    files = [f for pair in runs.values() for f in pair]
+    for f in files:
+        dp = _free_port(0)
+        servers.append(serve_rrd(f, dp))
+        pages[f] = web_url(wp, data_url(f, dp))
+    viewer = subprocess.Popen(web_command(wp, data_url(files[0], 1)), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        load = os.getloadavg()[0]
+        done = subprocess.run(["node", str(DRAW_SCRIPT), "--repeats", str(repeats), "--frames", str(frames),
+                               *[pages[f] for f in files]], capture_output=True, text=True, timeout=7200)
+        if done.returncode != 0:
+            raise RuntimeError(f"web_draw_cost.mjs failed: {done.stderr.strip()[-2000:]}")
+        result = json.loads(done.stdout.strip().splitlines()[-1])
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=10)
+        for server in servers:
+            server.shutdown()
+            server.server_close()
+    print(f"draw cost per frame in the web viewer (headless Chromium, SwiftShader, 1600x1000), {iterations} iterations, "
+          f"{repeats} alternated repeats in one browser session, {frames} frames each; load {load:.2f} -> "
+          f"{os.getloadavg()[0]:.2f} (1-min)")
+    for name, (empty, rrd) in runs.items():
+        e, r = result["pages"][pages[empty]], result["pages"][pages[rrd]]
+        ratios = [a / b for a, b in zip(r["wall_ms"], e["wall_ms"])]
+        work = [a / b for a, b in zip(r["work_ms"], e["work_ms"]) if a and b]
+        print(f"  {name}: {rrd.stat().st_size / 1e6:.2f} MB; frame wall {statistics.median(r['wall_ms']):.0f} ms vs "
+              f"empty {statistics.median(e['wall_ms']):.0f} ms: x{statistics.median(ratios):.2f} (repeats "
+              f"{', '.join(f'x{x:.2f}' for x in ratios)}; target <= x1.5); viewer work per frame "
+              f"x{statistics.median(work):.2f}" if work else "")
+        print(f"    drawn after {statistics.median(r['drawn_s']):.0f} s (empty: {statistics.median(e['drawn_s']):.0f} s)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=1000)
@@ -186,6 +250,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--png", type=Path, help="keep the last screenshot here")
     parser.add_argument("--screenshots", type=Path, metavar="DIR", help="write the docs screenshots into DIR instead")
+    parser.add_argument("--draw-cost", action="store_true", help="per-frame draw cost of lqr1d and lqr2d (issue 20's "
+                        "settings) against empty recordings with the same views, one browser session")
+    parser.add_argument("--frames", type=int, default=40, help="frames measured per page (--draw-cost)")
     args = parser.parse_args()
     missing = tools_missing()
     if missing:
@@ -195,6 +262,9 @@ def main() -> None:
         folder = Path(tmp)
         if args.screenshots:
             screenshots(folder, args.screenshots)
+            return
+        if args.draw_cost:
+            draw_cost(folder, args.iterations, args.repeats, args.frames)
             return
         rrd = args.rrd or record(folder, "lqr1d", args.iterations)
         # The same views with almost no data: what the viewer itself needs to start and draw them.

@@ -22,11 +22,9 @@ import errno
 import json
 import math
 import os
-import queue
 import signal
 import struct
 import sys
-import threading
 import time
 import uuid
 
@@ -74,6 +72,24 @@ POINT_SERIES = {  # entity -> (name, colour, marker size): one value per search
 SCALARS = ("metrics/J", "metrics/J_stderr", "metrics/J_band/upper", "metrics/J_band/lower", "metrics/grad_norm",
            "metrics/step_size", "metrics/convergence_statistic", "metrics/convergence/log10_T",
            "metrics/convergence/log10_threshold", "size/regions", "size/parameters", "metrics/J_star")
+# Drawn series that stay constant between changes: a point where the value changes, the one before it
+# (so that the line steps), and the last of each flush. A plot draws every point it is given on every
+# frame; these five would otherwise be 5 of the 12 lines of 1000 points a 1000-iteration run draws.
+# Their value at any iteration is still the latest point at or before it (as Rerun queries it).
+STEP_SERIES = frozenset({"metrics/J_star", "metrics/convergence/log10_threshold", "metrics/step_size", "size/regions",
+                         "size/parameters"})
+
+
+def step_points(values: np.ndarray, continued: bool, final: bool) -> np.ndarray:
+    """Which points of a step series to keep (a mask): the first (unless `continued`: values[0] is the
+    last point of the previous flush), each change and the point before it, and with `final` the last."""
+    change = np.zeros(len(values), bool)
+    change[0] = not continued
+    change[1:] = values[1:] != values[:-1]
+    keep = change.copy()
+    keep[:-1] |= change[1:]
+    keep[-1] |= final
+    return keep
 
 
 def region_values(theta: np.ndarray, base_family: str, n_regions: int) -> np.ndarray:
@@ -122,6 +138,10 @@ def read_frame(stream) -> tuple[str, dict] | None:
     header, payload = stream.read(n_header), stream.read(n_payload)
     if len(header) < n_header or len(payload) < n_payload:
         return None
+    return _decode_frame(header, payload)
+
+
+def _decode_frame(header: bytes, payload: bytes) -> tuple[str, dict]:
     h = json.loads(header)
     fields, offset = dict(h["values"]), 0
     for name, dtype, shape in h["arrays"]:
@@ -276,6 +296,7 @@ class _Target:
         self.canvas_keys: dict[str, tuple] = {}
         self.images: dict[str, bytes] = {}
         self.held_draw: dict | None = None  # live: the newest state view not sent yet
+        self.last_step: dict[str, tuple] = {}  # the last point of each step series (see _send_steps)
 
     def due(self) -> bool:
         return self.pending >= self.flush_iterations or time.monotonic() - self.last_flush >= self.flush_seconds
@@ -366,7 +387,7 @@ class RrdWriter:
             target, self._file = self._file, None
             if target is None:
                 return
-            self._flush(target)
+            self._flush(target, final=True)
             stream = target.stream
             stream.send_property("view", rn.values("gaps.View", record=self.record_identity, iterations=self.iterations))
             try:
@@ -392,7 +413,7 @@ class RrdWriter:
         if target is None:
             return
         try:  # the viewer keeps what it got; one that went away (closed, crashed) does not stop anything
-            self._flush(target)
+            self._flush(target, final=True)
             target.stream.flush(LIVE_TIMEOUT)
         except RuntimeError:
             pass
@@ -810,7 +831,7 @@ class RrdWriter:
             high=f["high"].ravel()))
 
     def _finished(self, f: dict) -> None:
-        self._flush(self._t)
+        self._flush(self._t, final=True)
         last = max(f["iterations"] - 1, 0)
         self._at(last, f["epoch"])
         reason = f["reason"]
@@ -828,7 +849,24 @@ class RrdWriter:
 
     # -- sending ---------------------------------------------------------------------------------
 
-    def _flush(self, t: _Target) -> None:
+    def _send_steps(self, t: _Target, entity: str, its, epochs, values, final: bool) -> None:
+        """A step series' points (`STEP_SERIES`): which are kept depends only on the values, never on when
+        flushes happen (the file's rows are the same whatever `flush_seconds`), except for a live view,
+        which also gets the newest point of each flush."""
+        last = t.last_step.get(entity)  # (iteration, epoch, value, sent) of the previous flush's last point
+        if last is not None:
+            its, epochs = np.concatenate([[last[0]], its]), np.concatenate([[last[1]], epochs])
+            values = np.concatenate([[last[2]], values])
+        if not len(values):
+            return
+        keep = step_points(values, last is not None, final)
+        if last is not None and last[3]:
+            keep[0] = False  # sent already
+        t.last_step[entity] = (int(its[-1]), int(epochs[-1]), float(values[-1]), bool(keep[-1]))
+        if keep.any():
+            t.stream.send_columns(entity, {ITERATION: its[keep], EPOCH: epochs[keep]}, rn.scalars_column(values[keep]))
+
+    def _flush(self, t: _Target, final: bool = False) -> None:
         if t.held_draw is not None:  # a live target: the newest state view, now
             f, t.held_draw, active = t.held_draw, None, self._t
             self._t = t
@@ -840,9 +878,17 @@ class RrdWriter:
             values = np.array([r[2] for r in t.scalars], np.float64)
             for j, entity in enumerate(SCALARS):
                 ok = np.isfinite(values[:, j])  # NaN (e.g. T before its window is full): no row
-                if ok.any():
+                if entity in STEP_SERIES:
+                    self._send_steps(t, entity, its[ok], epochs[ok], values[ok, j], final or t.live)
+                elif ok.any():
                     t.stream.send_columns(entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, rn.scalars_column(values[ok, j]))
             t.scalars = []
+        if final or t.live:  # the last point of each step series, where a flush before held it back
+            for entity, (it, epoch, value, sent) in t.last_step.items():
+                if not sent:
+                    t.stream.send_columns(entity, {ITERATION: np.array([it]), EPOCH: np.array([epoch])},
+                                          rn.scalars_column(np.array([value])))
+                    t.last_step[entity] = (it, epoch, value, True)
         for entity, rows in t.rows.items():
             self._send(t, entity, rows)
         t.rows = {}
@@ -888,36 +934,43 @@ def _num(x) -> float:
 
 # -- the writer process -------------------------------------------------------------------------
 
-class _PipeReader:
-    """A file-like reader over a pipe that a thread drains in 1 MB blocks from the start.
+BATCH_SECONDS = 0.05  # the writer lets frames gather this long after a small read: one wake-up per batch
 
-    One block per wake-up: a thread that woke per frame would wait for the interpreter lock
-    (5 ms each time) while the main thread imports the SDK, and the trainer would block on a full pipe.
-    """
+
+class _PipeFrames:
+    """The frames on a pipe, read in blocks of up to 1 MiB. After a read that found little, the
+    reader waits `BATCH_SECONDS` before the next: woken per frame (a thousand times a second on
+    lqr1d) the writer would spend more CPU on waking than on the frames (the 1 MiB pipe holds seconds)."""
 
     def __init__(self, fd: int) -> None:
-        self._blocks: queue.SimpleQueue = queue.SimpleQueue()
-        self._buffer = bytearray()
-        self._eof = False
+        self.fd = fd
+        self.buffer = bytearray()
 
-        def drain() -> None:
-            try:
-                while block := os.read(fd, 1 << 20):
-                    self._blocks.put(block)
-            finally:
-                self._blocks.put(b"")
-
-        threading.Thread(target=drain, daemon=True).start()
-
-    def read(self, n: int) -> bytes:
-        while len(self._buffer) < n and not self._eof:
-            block = self._blocks.get()
+    def __iter__(self):
+        offset, eof = 0, False
+        while True:
+            while True:  # every complete frame in the buffer
+                if len(self.buffer) - offset < _LENGTHS.size:
+                    break
+                n_header, n_payload = _LENGTHS.unpack_from(self.buffer, offset)
+                end = offset + _LENGTHS.size + n_header + n_payload
+                if len(self.buffer) < end:
+                    break
+                head = offset + _LENGTHS.size
+                yield _decode_frame(bytes(self.buffer[head:head + n_header]),
+                                    bytes(self.buffer[head + n_header:end]))
+                offset = end
+            del self.buffer[:offset]
+            offset = 0
+            if eof:
+                return  # (a frame cut short at the end is dropped)
+            block = os.read(self.fd, 1 << 20)
             if not block:
-                self._eof = True
-            self._buffer += block
-        out = bytes(self._buffer[:n])
-        del self._buffer[:n]
-        return out
+                eof = True
+                continue
+            self.buffer += block
+            if len(block) < 1 << 16:
+                time.sleep(BATCH_SECONDS)
 
 
 class _NoPandas:
@@ -932,10 +985,8 @@ class _NoPandas:
 def serve(fd: int) -> int:
     """The writer process: frames from the pipe `fd` -> the .rrd named by the first ("open") frame.
 
-    A thread drains the pipe from the start (before pyarrow and the SDK's core are loaded), so the
-    training process never blocks on it. Ctrl-C, SIGTERM and SIGHUP may go to the whole process
-    group: the writer ignores them and finishes when its input ends (the trainer closes it, or
-    dies), so the file is always written whole.
+    Ctrl-C, SIGTERM and SIGHUP may go to the whole process group: the writer ignores them and
+    finishes when its input ends (the trainer closes it, or dies), so the file is always written whole.
     """
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # sent to the whole group (a terminal, a batch scheduler) they
         if hasattr(signal, name):  # are the trainer's to handle; this writer finishes when its input ends
@@ -946,26 +997,15 @@ def serve(fd: int) -> int:
         pass
     if not any(isinstance(f, _NoPandas) for f in sys.meta_path):
         sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
-    stream = _PipeReader(fd)
-
-    frames: queue.SimpleQueue = queue.SimpleQueue()
-
-    def parse() -> None:  # frames are decoded as they come, ahead of the (slower) writer
-        try:
-            while (f := read_frame(stream)) is not None:
-                frames.put(f)
-        finally:
-            frames.put(None)
-
-    threading.Thread(target=parse, daemon=True).start()
-    first = frames.get()
+    frames = iter(_PipeFrames(fd))
+    first = next(frames, None)
     if first is None or first[0] != "open":
         print("rerun writer: no open frame on its input", file=sys.stderr)
         return 2
     o = first[1]
     writer = RrdWriter(o.pop("path"), metadata=o.pop("metadata"), **o)
     try:
-        while (f := frames.get()) is not None:
+        for f in frames:
             writer.frame(*f)
     finally:
         writer.close()

@@ -138,6 +138,19 @@ def test_partition_at_the_last_iteration_is_the_final_policy(lqr1d):
                                atol=1e-5)
 
 
+def test_step_series_hold_their_changes_and_read_exactly_at_every_iteration(lqr1d):
+    """size/regions is drawn with a point where it changes, the one before it and the last: at any
+    iteration, the latest point at or before it is the recorded value."""
+    result, mcap, rrd = lqr1d
+    t = table(rrd, "/size/regions")
+    its = t.column("iteration").to_pylist()
+    values = [v[0] for v in column(t, "/size/regions", "Scalars:scalars")]
+    recorded = [e.n_regions_after for e in read_recording(mcap).iterations]
+    assert len(its) < len(recorded) and its[0] == 0 and its[-1] == len(recorded) - 1
+    at = np.searchsorted(its, np.arange(len(recorded)), side="right") - 1
+    assert [values[i] for i in at] == recorded
+
+
 def test_expansions_appear_at_the_recorded_iterations(lqr1d):
     result, mcap, rrd = lqr1d
     recorded = [e.iteration for e in read_recording(mcap).events if type(e).__name__ == "SplitApplied"]
@@ -279,7 +292,9 @@ def test_gpomdp_linear_policy_and_the_exact_optimum(tmp_path):
     # J* of the best linear policy, exactly, on every iteration; the band is J +- 2 standard errors
     c = result.config
     j_star = best_linear_policy(make_env("lqr1d"), c.sigma, c.horizon, c.gamma)[1]
-    assert [v[0] for v in column(table(rrd, "/metrics/J_star"), "/metrics/J_star", "Scalars:scalars")] == [j_star] * 5
+    star = table(rrd, "/metrics/J_star")  # a constant: drawn from the first to the last iteration
+    assert [v[0] for v in column(star, "/metrics/J_star", "Scalars:scalars")] == [j_star] * 2
+    assert star.column("iteration").to_pylist() == [0, 4]
     se = [v[0] for v in column(table(rrd, "/metrics/J_stderr"), "/metrics/J_stderr", "Scalars:scalars")]
     upper = [v[0] for v in column(table(rrd, "/metrics/J_band/upper"), "/metrics/J_band/upper", "Scalars:scalars")]
     np.testing.assert_allclose(upper, result.J + 2 * np.array(se))
