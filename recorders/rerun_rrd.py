@@ -77,7 +77,7 @@ SCALARS = ("metrics/J", "metrics/J_stderr", "metrics/J_band/upper", "metrics/J_b
 # frame; these five would otherwise be 5 of the 12 lines of 1000 points a 1000-iteration run draws.
 # Their value at any iteration is still the latest point at or before it (as Rerun queries it).
 STEP_SERIES = frozenset({"metrics/J_star", "metrics/convergence/log10_threshold", "metrics/step_size", "size/regions",
-                         "size/parameters"})
+                         "size/parameters", "split_test/alpha"})
 
 
 def step_points(values: np.ndarray, continued: bool, final: bool) -> np.ndarray:
@@ -849,22 +849,23 @@ class RrdWriter:
 
     # -- sending ---------------------------------------------------------------------------------
 
-    def _send_steps(self, t: _Target, entity: str, its, epochs, values, final: bool) -> None:
+    def _send_steps(self, t: _Target, entity: str, times: dict[str, np.ndarray], values: np.ndarray,
+                    final: bool) -> None:
         """A step series' points (`STEP_SERIES`): which are kept depends only on the values, never on when
         flushes happen (the file's rows are the same whatever `flush_seconds`), except for a live view,
         which also gets the newest point of each flush."""
-        last = t.last_step.get(entity)  # (iteration, epoch, value, sent) of the previous flush's last point
+        last = t.last_step.get(entity)  # ({timeline: time}, value, sent) of the previous flush's last point
         if last is not None:
-            its, epochs = np.concatenate([[last[0]], its]), np.concatenate([[last[1]], epochs])
-            values = np.concatenate([[last[2]], values])
+            times = {k: np.concatenate([[last[0][k]], v]) for k, v in times.items()}
+            values = np.concatenate([[last[1]], values])
         if not len(values):
             return
         keep = step_points(values, last is not None, final)
-        if last is not None and last[3]:
+        if last is not None and last[2]:
             keep[0] = False  # sent already
-        t.last_step[entity] = (int(its[-1]), int(epochs[-1]), float(values[-1]), bool(keep[-1]))
+        t.last_step[entity] = ({k: int(v[-1]) for k, v in times.items()}, float(values[-1]), bool(keep[-1]))
         if keep.any():
-            t.stream.send_columns(entity, {ITERATION: its[keep], EPOCH: epochs[keep]}, rn.scalars_column(values[keep]))
+            t.stream.send_columns(entity, {k: v[keep] for k, v in times.items()}, rn.scalars_column(values[keep]))
 
     def _flush(self, t: _Target, final: bool = False) -> None:
         if t.held_draw is not None:  # a live target: the newest state view, now
@@ -879,23 +880,23 @@ class RrdWriter:
             for j, entity in enumerate(SCALARS):
                 ok = np.isfinite(values[:, j])  # NaN (e.g. T before its window is full): no row
                 if entity in STEP_SERIES:
-                    self._send_steps(t, entity, its[ok], epochs[ok], values[ok, j], final or t.live)
+                    self._send_steps(t, entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, values[ok, j], final or t.live)
                 elif ok.any():
                     t.stream.send_columns(entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, rn.scalars_column(values[ok, j]))
             t.scalars = []
         if final or t.live:  # the last point of each step series, where a flush before held it back
-            for entity, (it, epoch, value, sent) in t.last_step.items():
+            for entity, (times, value, sent) in t.last_step.items():
                 if not sent:
-                    t.stream.send_columns(entity, {ITERATION: np.array([it]), EPOCH: np.array([epoch])},
+                    t.stream.send_columns(entity, {k: np.array([v]) for k, v in times.items()},
                                           rn.scalars_column(np.array([value])))
-                    t.last_step[entity] = (it, epoch, value, True)
+                    t.last_step[entity] = (times, value, True)
         for entity, rows in t.rows.items():
-            self._send(t, entity, rows)
+            self._send(t, entity, rows, final or t.live)
         t.rows = {}
         t.pending = 0
         t.last_flush = time.monotonic()
 
-    def _send(self, t: _Target, entity: str, rows: Rows) -> None:
+    def _send(self, t: _Target, entity: str, rows: Rows, final: bool = False) -> None:
         if not rows.times:
             return
         times = np.array(rows.times, np.int64)
@@ -903,6 +904,10 @@ class RrdWriter:
         if times.shape[1] == 3:
             index[SEARCH] = times[:, 2]
         p = rows.parts
+        if rows.kind == "scalars" and entity in STEP_SERIES:
+            self._send_steps(t, entity, index, np.array(p["scalars"], np.float64), final)
+            rows.times, rows.parts = [], {}
+            return
         if rows.kind == "scalars":
             columns = rn.scalars_column(np.array(p["scalars"], np.float64))
         elif rows.kind == "strips":
