@@ -6,8 +6,8 @@
    runs it, in three variants alternated in one script run -- `--no-record`, `--no-rerun` (MCAP
    only) and the default (MCAP + Rerun) -- each a fresh process (start-up, imports, final
    evaluation included). Medians of --repeats of wall time, and of CPU time (the process and its
-   children: the .rrd is written by a child process on the other core). The Rerun part is
-   (default - MCAP only) / no recording; target <= 0.10 of the x1.20 the default may cost.
+   children: the .rrd is written by a child process on the other core). Targets (issue 20), CPU:
+   the default <= x1.20 and MCAP only <= x1.10 of `--no-record`.
 2. MuJoCo-Ant-size synthetic iterations (N=100, H=200, dS=27, dA=8, 16 regions; states are
    smooth random walks, as in bench_record.py): time in the recorder's record()/close() per
    iteration in the training process, background writer (what `gaps train` does) and in-process
@@ -91,9 +91,10 @@ def cli(iterations: int, repeats: int, folder: str) -> None:
     for k in variants:
         print(f"  {k:24s} wall {w[k]:6.2f} s (x{w[k] / none:4.2f})   CPU incl. children {c[k]:6.2f} s "
               f"(x{c[k] / c['no recording']:4.2f})")
-    print(f"  Rerun part of the default: wall +{(both - mcap) / none:.3f} of training alone (target <= 0.10), "
-          f"CPU +{(c['MCAP + Rerun (default)'] - c['MCAP only']) / c['no recording']:.3f}; "
-          f"default vs no recording x{both / none:.2f} (target <= x1.20)")
+    ratio = {k: statistics.median(a / b for a, b in zip(cpu[k], cpu["no recording"])) for k in variants}
+    print(f"  CPU, median of the per-round ratios: MCAP only x{ratio['MCAP only']:.3f} (target <= x1.10), default "
+          f"x{ratio['MCAP + Rerun (default)']:.3f} (target <= x1.20); the Rerun part "
+          f"+{(c['MCAP + Rerun (default)'] - c['MCAP only']) / c['no recording']:.3f} of no recording")
     size = os.path.getsize(os.path.join(folder, "run.rrd"))
     print(f"  .rrd size {size / 1e6:.2f} MB ({size / iterations / 1e3:.2f} kB/iteration)")
 

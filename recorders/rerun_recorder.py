@@ -12,9 +12,10 @@ The work is split in two stages, and every .rrd goes through both:
 2. `recorders.rerun_rrd.RrdWriter` turns frames into Rerun data (columns sent in bulk with
    `send_columns`), with the default blueprint, and writes the file.
 
-`gaps train` runs stage 1 in the training process and stage 2 in a child process
-(`python -m recorders.rerun_rrd`) fed through a pipe, so that importing the Rerun SDK and
-building its data run on the other core instead of delaying training (`background=True`).
+`gaps train` runs stage 1 in the training process and stage 2 in a child process fed through a
+pipe (`background=True`): a fork of the trainer on Linux (no interpreter to start, numpy already
+loaded), else `python -m recorders.rerun_rrd`, so that building the Rerun data runs on the other
+core instead of delaying training. Either can also stream the view to a live viewer (`live=`).
 `gaps replay to-rerun` feeds the events read back from an MCAP record to the same two stages
 in one process. The output depends only on the events and the run metadata, never on
 wall-clock time (no `log_time`; the recording id is derived from the config and metadata).
@@ -25,6 +26,7 @@ pickle, nothing is evaluated on the receiving side.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import subprocess
@@ -392,6 +394,7 @@ def _fork_writer() -> _Child:
         pass
     pid = os.fork()
     if pid == 0:  # the writer
+        gc.freeze()  # the trainer's objects are never collected here: a collection would touch (copy) their pages
         code = 1
         try:
             os.dup2(frames_r, 0)

@@ -6,14 +6,17 @@ so every 2-D panel here is a *canvas*: data are mapped onto a fixed 1.6 x 1 rect
 separate x and y scales, and the frame, grid, tick marks and tick labels are drawn with it.
 Series, bars and text use Rerun's own plots (time series, bar charts), which have real axes.
 
-Per-iteration rows are buffered and sent in columns (`send_columns`), one call per entity,
-every `flush_iterations` (and `flush_seconds`, if set) and at the end. The SDK encodes the
-recording in memory (`binary_stream`); `close()` writes it whole through
-`recorders.output.OutputFile`: beside the target, every write checked, the SDK's flush bounded
-by `FLUSH_TIMEOUT`, renamed into place once complete. A .rrd is complete or absent, never cut. This module imports neither `gaps`
-nor the Rerun SDK at module level (the SDK is imported when a writer is created): `python -m recorders.rerun_rrd` is the writer
-process of `gaps train` (frames on stdin, see `rerun_recorder.write_frame`), and it starts
-reading its pipe before it imports the SDK, so the training process never waits for it.
+The Rerun data are built by `recorders.rerun_native` (arrow arrays through the SDK's native core;
+the SDK's Python classes are never imported here). Per-iteration rows are buffered and sent in
+columns, one call per entity, every `flush_iterations` (and `flush_seconds`, if set) and at the
+end. The SDK encodes the recording in memory; `close()` writes it whole through
+`recorders.output.OutputFile`: beside the target, every write checked, the SDK's flush bounded by
+`FLUSH_TIMEOUT`, renamed into place once complete. A .rrd is complete or absent, never cut. A
+writer may also stream the same recording to a live viewer (`live=`), with its own flushes.
+
+This module imports neither `gaps` nor the Rerun SDK at module level: `serve()` is the writer
+process of `gaps train` (frames on a pipe, see `write_frame`), a fork of the trainer or
+`python -m recorders.rerun_rrd`.
 """
 
 from __future__ import annotations
