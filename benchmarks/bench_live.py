@@ -66,9 +66,9 @@ def run(folder: Path, name: str, iterations: int, env: str, live: bool) -> tuple
                 trainer.send_signal(signal.SIGINT)  # done: stop serving
         trainer.wait(timeout=600)
     finally:
-        if browser is not None:
+        if browser is not None:  # node ends the Chromium it started (its own process group) on SIGTERM
             browser.terminate()
-            browser.wait(timeout=30)
+            browser.wait(timeout=60)
         if trainer.poll() is None:
             trainer.kill()
             trainer.wait()

@@ -32,9 +32,16 @@ for (let i = 0; i < args.length; i++) {
 const browser = await puppeteer.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
   headless: true,
-  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+  handleSIGINT: false, handleSIGTERM: false, handleSIGHUP: false,  // ours, below: the browser never outlives us
+  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--disable-crash-reporter", "--disable-breakpad",
          "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", `--window-size=${opt.width},${opt.height}`],
 });
+for (const sig of ["SIGINT", "SIGTERM", "SIGHUP"]) {
+  process.on(sig, () => {  // Chromium runs in its own process group (puppeteer starts it detached): end all of it
+    try { process.kill(-browser.process().pid, "SIGKILL"); } catch { /* gone already */ }
+    process.exit(128 + { SIGINT: 2, SIGTERM: 15, SIGHUP: 1 }[sig]);
+  });
+}
 const median = (xs) => { const s = [...xs].sort((a, b) => a - b); const m = s.length >> 1; return s.length % 2 ? s[m] : (s[m - 1] + s[m]) / 2; };
 const result = { pages: {}, frames: opt.frames, load_start: os.loadavg()[0] };
 try {

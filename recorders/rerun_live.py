@@ -16,6 +16,7 @@ crash), it says so and keeps the view until Ctrl-C; a resume that replaces the f
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -45,6 +46,15 @@ def live_page(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url={quote(grpc_url(grpc_port), safe='')}"
 
 
+def _background_server() -> None:
+    """In the web viewer's server process: it ends with gaps, and yields the CPU to training (niced)."""
+    _die_with_parent()
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+
+
 class LiveViewer:
     """A viewer process on 127.0.0.1 that recordings are streamed to (see the module doc).
 
@@ -65,7 +75,7 @@ class LiveViewer:
             command = [rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(self.web_port),
                        "--port", str(self.grpc_port), "--server-memory-limit", SERVER_MEMORY]
             self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=self._log,
-                                            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                            preexec_fn=_background_server if sys.platform.startswith("linux") else None)
         else:
             command = [rerun_cli(), "--bind", "127.0.0.1", "--port", str(self.grpc_port), "--expect-data-soon",
                        "--hide-welcome-screen"]
