@@ -165,10 +165,19 @@ def values(archetype: str, **components) -> dict:
     return {descriptor(archetype, k): value_array(v) for k, v in components.items() if v is not None}
 
 
-def series_lines(name: str, colour, width: float) -> dict:
-    return {descriptor("SeriesLines", "colors", "Color"): _u32(rgba(colour)),
-            descriptor("SeriesLines", "names", "Name"): _utf8([name]),
-            descriptor("SeriesLines", "widths", "StrokeWidth"): _f32([width])}
+_AGGREGATION = {"Off": 1, "Average": 2, "Max": 3, "Min": 4, "MinMax": 5, "MinMaxAverage": 6}
+
+
+def series_lines(name: str, colour, width: float, aggregation: str | None = None) -> dict:
+    """A line series' style; `aggregation`: how the plot merges points that fall on one pixel column
+    (Rerun's default averages them; "Off" keeps a step's two points, so the line steps)."""
+    out = {descriptor("SeriesLines", "colors", "Color"): _u32(rgba(colour)),
+           descriptor("SeriesLines", "names", "Name"): _utf8([name]),
+           descriptor("SeriesLines", "widths", "StrokeWidth"): _f32([width])}
+    if aggregation is not None:
+        out[descriptor("SeriesLines", "aggregation_policy", "AggregationPolicy")] = pa.array(
+            [_AGGREGATION[aggregation]], type=pa.uint8())
+    return out
 
 
 def series_points(name: str, colour, size: float) -> dict:

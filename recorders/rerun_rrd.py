@@ -502,8 +502,9 @@ class RrdWriter:
         if versions:
             t.stream.send_property("versions", rn.values("gaps.Versions", **{k.replace("-", "_"): v
                                                                              for k, v in versions.items()}))
-        for entity, (name, colour, width) in SERIES.items():
-            self._log(entity, rn.series_lines(name, colour, width), static=True)
+        for entity, (name, colour, width) in SERIES.items():  # (averaging a step's two points would slope it)
+            self._log(entity, rn.series_lines(name, colour, width, "Off" if entity in STEP_SERIES else None),
+                      static=True)
         for entity, (name, colour, size) in POINT_SERIES.items():
             self._log(entity, rn.series_points(name, colour, size), static=True)
         self._log("run/description", rn.text_document(self._description(f, run_meta, versions), "text/markdown"),

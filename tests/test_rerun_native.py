@@ -50,6 +50,8 @@ RGBA = np.array([[10, 20, 30, 255], [200, 100, 0, 128]], np.uint8)
 
 def test_one_row_archetypes_equal_the_sdks():
     same(ours(rn.series_lines("J", RGBA[0], 1.5)), sdk_row(rr.SeriesLines(names="J", colors=[RGBA[0]], widths=1.5)))
+    same(ours(rn.series_lines("J", RGBA[0], 1.5, "Off")),
+         sdk_row(rr.SeriesLines(names="J", colors=[RGBA[0]], widths=1.5, aggregation_policy="Off")))
     same(ours(rn.series_points("p", RGBA[1], 4.5)), sdk_row(rr.SeriesPoints(names="p", colors=[RGBA[1]], marker_sizes=4.5)))
     same(ours(rn.text_log("hello", "WARN")), sdk_row(rr.TextLog("hello", level="WARN")))
     same(ours(rn.text_document("# x", "text/markdown")), sdk_row(rr.TextDocument("# x", media_type="text/markdown")))
