@@ -26,14 +26,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
-from urllib.parse import quote
 
 os.environ.setdefault("CI", "1")  # the rerun executable sends no usage analytics when CI is set
 
-from recorders.rerun_view import _free_port, data_url, serve_rrd, web_command, web_url  # noqa: E402
+from recorders.rerun_view import _RrdHandler, _free_port, data_url, serve_rrd, web_command, web_url  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "benchmarks" / "web_screenshot.mjs"
@@ -65,41 +63,24 @@ def ocr(png: Path) -> str:
     return done.stdout
 
 
-class _StalledHandler(http.server.BaseHTTPRequestHandler):
-    """Serves one .rrd, pausing after its first `stall_after` bytes (a slow network, a slow disk)."""
+class _StalledHandler(_RrdHandler):
+    """Serves the .rrd as `gaps view` does, pausing after its first `stall_after` bytes (a slow network)."""
 
-    rrd: Path
-    name: str
     stall_after: int
     stall_seconds: float
 
-    def do_GET(self) -> None:  # noqa: N802
-        if self.path.split("?")[0] != "/" + self.name:
-            self.send_error(404)
-            return
-        data = self.rrd.read_bytes()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/octet-stream")
-        self.send_header("Content-Length", str(len(data)))
-        self.send_header("Access-Control-Allow-Origin", "*")
-        self.end_headers()
+    def write_body(self, data: bytes) -> None:
         self.wfile.write(data[:self.stall_after])
         self.wfile.flush()
         time.sleep(self.stall_seconds)
         self.wfile.write(data[self.stall_after:])
 
-    def log_message(self, *args) -> None:
-        pass
-
 
 def serve_stalled(rrd: Path, port: int, stall_after: int, stall_seconds: float) -> http.server.ThreadingHTTPServer:
     """As `recorders.rerun_view.serve_rrd`, but the response pauses after `stall_after` bytes: the viewer
     then has the recording's start, and draws frames of it, before the rest (the blueprint) arrives."""
-    handler = type("Handler", (_StalledHandler,), {"rrd": Path(rrd), "name": quote(Path(rrd).name),
-                                                   "stall_after": stall_after, "stall_seconds": stall_seconds})
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    return server
+    stalled = type("Stalled", (_StalledHandler,), {"stall_after": stall_after, "stall_seconds": stall_seconds})
+    return serve_rrd(rrd, port, stalled)
 
 
 def tools_missing() -> str:

@@ -10,17 +10,8 @@
 // median of the frames' wall time (input to the frame after it drawn) and of the viewer's own work per
 // frame (the requestAnimationFrame callback, where the WASM viewer lays out and renders), in ms.
 // Prints one JSON line: {"pages": {URL: {"wall_ms": [...per repeat], "work_ms": [...]}}, "load": ...}.
-import { createRequire } from "node:module";
-import path from "node:path";
-import fs from "node:fs";
 import os from "node:os";
-import { fileURLToPath } from "node:url";
-
-const here = path.dirname(fileURLToPath(import.meta.url));
-const candidates = [process.env.PUPPETEER_CORE, path.join(here, "..", ".web", "node_modules", "puppeteer-core")].filter(Boolean);
-const found = candidates.find((p) => fs.existsSync(p));
-if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run `make web-tools`"); process.exit(3); }
-const puppeteer = createRequire(import.meta.url)(found);
+import { launch } from "./web_browser.mjs";
 
 const args = process.argv.slice(2);
 const opt = { repeats: 3, frames: 40, width: 1600, height: 1000, timeout: 300 };
@@ -29,19 +20,7 @@ for (let i = 0; i < args.length; i++) {
   if (args[i].startsWith("--")) { opt[args[i].slice(2)] = Number(args[i + 1]); i++; } else urls.push(args[i]);
 }
 
-const browser = await puppeteer.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  handleSIGINT: false, handleSIGTERM: false, handleSIGHUP: false,  // ours, below: the browser never outlives us
-  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--disable-crash-reporter", "--disable-breakpad",
-         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", `--window-size=${opt.width},${opt.height}`],
-});
-for (const sig of ["SIGINT", "SIGTERM", "SIGHUP"]) {
-  process.on(sig, () => {  // Chromium runs in its own process group (puppeteer starts it detached): end all of it
-    try { process.kill(-browser.process().pid, "SIGKILL"); } catch { /* gone already */ }
-    process.exit(128 + { SIGINT: 2, SIGTERM: 15, SIGHUP: 1 }[sig]);
-  });
-}
+const browser = await launch(opt.width, opt.height);
 const median = (xs) => { const s = [...xs].sort((a, b) => a - b); const m = s.length >> 1; return s.length % 2 ? s[m] : (s[m - 1] + s[m]) / 2; };
 const result = { pages: {}, frames: opt.frames, load_start: os.loadavg()[0] };
 try {

@@ -19,16 +19,8 @@
 //   changed_after_stable  whether a screenshot --settle seconds (default 5) later still differs; OUT.png is it
 // Chromium: $CHROMIUM or /usr/bin/chromium; puppeteer-core: $PUPPETEER_CORE or .web/node_modules/puppeteer-core
 // (`make web-tools` installs both).  Only 127.0.0.1 is reachable from the browser.
-import { createRequire } from "node:module";
-import path from "node:path";
 import fs from "node:fs";
-import { fileURLToPath } from "node:url";
-
-const here = path.dirname(fileURLToPath(import.meta.url));
-const candidates = [process.env.PUPPETEER_CORE, path.join(here, "..", ".web", "node_modules", "puppeteer-core")].filter(Boolean);
-const found = candidates.find((p) => fs.existsSync(p));
-if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run `make web-tools`"); process.exit(3); }
-const puppeteer = createRequire(import.meta.url)(found);
+import { launch } from "./web_browser.mjs";
 
 const [url, out, ...rest] = process.argv.slice(2);
 const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null, again: null, out2: null,
@@ -38,19 +30,7 @@ for (let i = 0; i < rest.length; i += 2) {
   opt[key] = key === "data" || key === "out2" ? rest[i + 1] : Number(rest[i + 1]);
 }
 
-const browser = await puppeteer.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  handleSIGINT: false, handleSIGTERM: false, handleSIGHUP: false,  // ours, below: the browser never outlives us
-  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--disable-crash-reporter", "--disable-breakpad",
-         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", `--window-size=${opt.width},${opt.height}`],
-});
-for (const sig of ["SIGINT", "SIGTERM", "SIGHUP"]) {
-  process.on(sig, () => {  // Chromium runs in its own process group (puppeteer starts it detached): end all of it
-    try { process.kill(-browser.process().pid, "SIGKILL"); } catch { /* gone already */ }
-    process.exit(128 + { SIGINT: 2, SIGTERM: 15, SIGHUP: 1 }[sig]);
-  });
-}
+const browser = await launch(opt.width, opt.height);
 const errors = [];
 let t0 = 0, loadEvent = null, dataEnd = opt.data ? null : 0, dataBytes = 0, canvas = null, drawn = null;
 const s = (t) => (t === null ? null : Math.round((t - t0)) / 1000);

@@ -308,7 +308,7 @@ class _Target:
 # -- the writer ---------------------------------------------------------------------------------
 
 FLUSH_TIMEOUT = 60.0  # seconds the SDK may take to finish encoding the recording at close before it is an error
-LIVE_SECONDS = 0.25  # a live viewer gets the buffered rows at least this often
+LIVE_SECONDS = 1.0  # a live viewer gets the buffered rows this often (a page takes in few large chunks faster than many)
 LIVE_TIMEOUT = 10.0  # seconds a live viewer may take to accept the end of the stream (then it is left)
 
 

@@ -223,15 +223,18 @@ class _RrdHandler(http.server.BaseHTTPRequestHandler):
         self.send_header("Access-Control-Allow-Origin", "*")  # the viewer page is on another port of 127.0.0.1
         self.send_header("Cache-Control", "no-store")
         self.end_headers()
+        self.write_body(data)
+
+    def write_body(self, data: bytes) -> None:
         self.wfile.write(data)
 
     def log_message(self, *args) -> None:
         pass
 
 
-def serve_rrd(rrd: Path, port: int) -> http.server.ThreadingHTTPServer:
+def serve_rrd(rrd: Path, port: int, handler_class: type = _RrdHandler) -> http.server.ThreadingHTTPServer:
     """An HTTP server on 127.0.0.1:`port` that serves the file `rrd` as /<its name> (call shutdown() to stop)."""
-    handler = type("Handler", (_RrdHandler,), {"rrd": Path(rrd), "name": quote(Path(rrd).name)})
+    handler = type("Handler", (handler_class,), {"rrd": Path(rrd), "name": quote(Path(rrd).name)})
     server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     return server
