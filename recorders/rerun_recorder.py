@@ -43,7 +43,7 @@ from gaps.envs import make_env
 from gaps.lqr_exact import best_linear_policy
 
 from .mcap_recorder import RecordingExists, git_state, package_versions
-from .rerun_rrd import RrdWriter, clipped_boxes, region_values, write_frame
+from .rerun_rrd import RrdWriter, clipped_boxes, region_values, serve, write_frame
 
 __all__ = ["RerunRecorder", "ViewFrames", "RecordingExists", "clipped_boxes", "live_metadata", "region_values",
            "rerun_path_for"]  # clipped_boxes and region_values live with the writer that draws with them
@@ -405,8 +405,6 @@ def _fork_writer() -> _Child:
             sys.stdout = open(1, "w", closefd=False)  # not the trainer's buffers (never flushed here)
             sys.stderr = open(2, "w", buffering=1, closefd=False)
             os.environ.setdefault("CI", "1")  # no usage analytics from a writer process
-            from .rerun_rrd import serve  # noqa: PLC0415
-
             code = serve(0)
         except BaseException as e:  # noqa: BLE001 - reported on the error pipe, the trainer reads it
             try:
