@@ -280,6 +280,7 @@ class RerunRecorder:
                        flush_iterations=flush_iterations, recording_id=recording_id, color_by=color_by, force=force,
                        live=live)
         self._identity = record_identity
+        self._target = str(self.path) if self.path is not None else "the live view"
         self._closed = False
         self._child = None
         self._writer = None
@@ -302,7 +303,7 @@ class RerunRecorder:
         try:
             write_frame(self._child.stdin, kind, fields)
         except (BrokenPipeError, OSError):  # the view is not the record: training goes on, the error is kept
-            self.error = f"the Rerun writer for {self.path} exited early: {self._child_error()}"
+            self.error = f"the Rerun writer for {self._target} exited early: {self._child_error()}"
 
     def record(self, event: Event) -> None:
         if self._closed:
@@ -318,7 +319,7 @@ class RerunRecorder:
                 try:  # the iteration reaches the writer now: if training dies, the view lacks at most it
                     self._child.stdin.flush()
                 except OSError:
-                    self.error = f"the Rerun writer for {self.path} exited early: {self._child_error()}"
+                    self.error = f"the Rerun writer for {self._target} exited early: {self._child_error()}"
         elif isinstance(event, RunFinished):  # the run is over: the .rrd is complete (footer) when train() returns
             self.close()
 
@@ -337,7 +338,7 @@ class RerunRecorder:
                 pass
             code = self._child.wait()
             if code != 0 and not self.error:
-                self.error = f"the Rerun writer for {self.path} failed (exit {code}): {self._child_error()}"
+                self.error = f"the Rerun writer for {self._target} failed (exit {code}): {self._child_error()}"
 
     def discard(self) -> None:
         """Close without writing anything: no .rrd appears (an existing one stays as it was)."""
