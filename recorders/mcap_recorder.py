@@ -39,6 +39,7 @@ from gaps.events import Event, IterationDone, RunEvaluated, RunFinished, RunStar
 from . import codec
 from .mcap_writer import ChunkWriter
 from .output import OutputExists, OutputFile
+from .platform_info import describe as describe_platform
 from .schema import CLASSES, FORMAT_VERSION, PROFILE, TOPICS, WALL_CLOCK_TOPIC, log_time, record_identity
 
 RECORD_DTYPES = {"float64": "<f8", "float32": "<f4"}
@@ -152,6 +153,9 @@ class McapRecorder:
         # (iteration, event, partition after it, splits so far) of the last two iterations handed over
         self._recent: deque = deque(maxlen=2)
         self._splits = 0
+        # --record-batches searches with --split-window K > 1: the last K - 1 batches not written
+        # with their iteration, which a pooled search may still use (then written on /split/batch)
+        self._unwritten: deque = deque(maxlen=0)
         self._closed = False
         self.failure: RecordingWriteError | None = None
         self._writer = ChunkWriter(self.output, compression, background=background)
@@ -206,6 +210,8 @@ class McapRecorder:
                 self._run_started(event)
             elif isinstance(event, SplitSearched):
                 self._searched = self._iteration_open = True
+                if event.result.pool is not None:
+                    self._write_pooled_batches(event)
                 self._write("/split/search", codec.encode_split_search(event), event.iteration)
             elif isinstance(event, SplitApplied):
                 self._pending_partition, self._iteration_open = event, True
@@ -221,8 +227,26 @@ class McapRecorder:
         except OSError as e:
             self._fail(e)
 
+    def _write_pooled_batches(self, e: SplitSearched) -> None:
+        """The earlier batches a pooled search looked at that their own iterations did not keep
+        (--record-batches searches), on /split/batch in the searching iteration's chunk, once: every
+        batch of the available window, also those its ESS floor left out (re-deriving that
+        decision needs their weights)."""
+        available = len(e.result.pool.window_ess)
+        wanted = set(range(e.iteration - available + 1, e.iteration))
+        for j, batch in [entry for entry in self._unwritten if entry[0] in wanted]:
+            self._write("/split/batch", codec.encode_batch(j, batch, self._dtype), e.iteration)
+        self._unwritten = deque((entry for entry in self._unwritten if entry[0] not in wanted),
+                                maxlen=self._unwritten.maxlen)
+
+    def remember_batches(self, batches: list[tuple[int, object]]) -> None:
+        """Batches of earlier iterations, not written, that a pooled search may still use."""
+        if self._unwritten.maxlen:
+            self._unwritten.extend(batches)
+
     def _run_started(self, e: RunStarted) -> None:
         self._started = e
+        self._keep_window(e)
         started = codec.encode_run_started(e, self._dtype, FORMAT_VERSION, self.record_batches)
         run = {
             "format_version": str(FORMAT_VERSION),
@@ -247,10 +271,17 @@ class McapRecorder:
         self._seed = seed
         self._writer.add_metadata("gaps.run", run)
         self._writer.add_metadata("gaps.versions", package_versions())
+        self._writer.add_metadata("gaps.platform", describe_platform())  # where the numbers were computed
+
+    def _keep_window(self, e: RunStarted) -> None:
+        if self.record_batches == "searches" and e.config.algo == "gaps" and e.config.split_window > 1:
+            self._unwritten = deque(maxlen=e.config.split_window - 1)
 
     def _iteration_done(self, e: IterationDone) -> None:
         keep_batch = self.record_batches == "all" or (self.record_batches == "searches" and self._searched)
         self._searched = False
+        if not keep_batch and self._unwritten.maxlen:
+            self._unwritten.append((e.iteration, e.batch))
         for topic, msg in codec.encode_iteration(e, self._dtype, with_batch=keep_batch).items():
             self._write(topic, msg, e.iteration)
         partition = self._recent[-1][2] if self._recent else (self._started.partition if self._started else None)
@@ -333,6 +364,12 @@ class McapRecorder:
                        output=output, publish=False)
         recorder._seed = seed
         return recorder
+
+    def continue_window(self, started: RunStarted, batches: list[tuple[int, object]]) -> None:
+        """A continued record (its RunStarted is among the copied messages): the batches of the
+        convergence window that `replay.resume` rebuilt, which a pooled search may still use."""
+        self._keep_window(started)
+        self.remember_batches(batches)
 
     def write_run_metadata(self, run: dict[str, str]) -> None:
         """The `gaps.run` and `gaps.versions` metadata records (of a continued record)."""

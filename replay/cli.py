@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
 import time
@@ -19,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from gaps import cpu_dispatch
 from gaps.config import Config, ConfigError
 from gaps.envs import ENV_NAMES, env_preset, make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
-from gaps.lqr_exact import best_linear_policy, expected_return
+from gaps.lqr_exact import NotComputable, best_linear_policy, expected_return
 from gaps.split_test import CORRECTIONS, SPLIT_TESTS
 from gaps.train import TrainingDiverged, TrainState, train
 from recorders.mcap_recorder import (FSYNC_POLICIES, RECORD_BATCHES, McapRecorder, RecordingExists,
@@ -36,10 +38,12 @@ from recorders.rerun_view import ViewError, has_display, stale_reason, to_rerun,
 from ._startup import is_gaps_command
 from .calibrate import NULLS
 from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
+from .rounding import ULP_BOUND
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
-from .report import ReportError, report
-from .sweep import EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, parse_list, parse_out, parse_seeds, plan, sweep
+from .report import ReportError, report, shown
+from .sweep import (EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, SweepWriteError, parse_list, parse_out, parse_seeds,
+                    plan, sweep)
 
 DESCRIPTION = """\
 GAPS (Gradient-based Adaptive Policy Search) and the GPOMDP baseline.
@@ -97,7 +101,8 @@ def _add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = (
 def _add_record_format_flags(group) -> None:
     group.add_argument("--record-batches", choices=RECORD_BATCHES, default="all",
                        help="which iterations keep their samples (/iteration/batch): all, searches (only where a split "
-                       "search ran: every split decision can still be re-checked from its samples; gradients, "
+                       "search ran, and the earlier batches a pooled search used (--split-window), on /split/batch: "
+                       "every split decision can still be re-checked from its samples; gradients, "
                        "parameters and scalars are kept at every iteration) or none (default: all)")
     group.add_argument("--record-dtype", choices=("float64", "float32"), default="float64",
                        help="precision of the recorded states and actions; everything else is always "
@@ -114,6 +119,9 @@ def _add_sweep_parser(sub) -> None:
         "records, continues incomplete ones exactly (gaps resume) and refuses records made with other settings. "
         "Every gaps train setting applies to every run; settings left unset come from each environment's preset. "
         "Then: gaps report DIR.",
+        epilog="exit status: 0 every run done; 1 a run failed; 2 refused (a bad flag, another sweep writing into DIR, "
+        "records made with other settings: nothing started); 74 the disk filled up (the sweep stopped, sweep.json "
+        "says where every run stands: make room and run it again); 130 interrupted (run it again to continue).",
     )
     p.add_argument("--env", required=True, metavar="ENVS", help="comma-separated environments, e.g. lqr1d,minigolf")
     p.add_argument("--algo", default="gaps,gpomdp", metavar="ALGOS", help="comma-separated: gaps, gpomdp "
@@ -213,7 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
         "resume", help="continue a run from its record (cut by a crash, Ctrl-C or a full disk), exactly",
         description="Continue the run recorded in RUN.mcap from the end of its last complete iteration, with the "
         "record's settings. The continued record is identical (every message but the wall clock) to the record of "
-        "the same run never interrupted; it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
+        "the same run never interrupted (on a machine with the same numerical paths: docs/reproducibility.md); "
+        "it replaces RUN.mcap (atomically, once it holds every iteration RUN.mcap "
         "held) unless --out is given. See docs/resume.md.",
     )
     resume.epilog = EXIT_CODES
@@ -278,7 +287,7 @@ def _add_replay_parser(sub) -> None:
                        "the final policy for the last epoch)")
 
     p = command("info", "env, algorithm, seed, iterations, epochs, expansions, final J, parameters, "
-                "whether the file was cut short")
+                "whether the file was cut short or is damaged (then exit 1: a complete file's CRCs are checked)")
     p.add_argument("run", metavar="RUN.mcap")
     p = command("searches", "one line per recorded split search: index (the N of whatif --search N), iteration, epoch, "
                 "region, axis, candidates, tested, valid, chosen threshold, its Rayleigh p, the smallest p")
@@ -287,8 +296,12 @@ def _add_replay_parser(sub) -> None:
                 "theta}]} (null bounds are unbounded) or {iteration, sigma, K}")
     p.add_argument("run", metavar="RUN.mcap")
     which(p)
-    p = command("recheck", "re-run every recorded split decision on its stored batch; exit 0 iff all reproduce exactly")
+    p = command("recheck", "re-run every recorded split decision on its stored batch; decisions (valid candidates, "
+                "the chosen one and its threshold, found or not, the partition, policy parameters) are compared "
+                "exactly, computed values (gradients, statistics, p-values) in ulps; exit 0 iff every decision "
+                f"reproduces and every value is within {ULP_BOUND:.0f} ulps (docs/reproducibility.md)")
     p.add_argument("run", metavar="RUN.mcap")
+    p.add_argument("--exact", action="store_true", help="exit 0 only if every recorded number reproduces bit for bit")
     p = command("whatif", "re-run one recorded split search with other settings")
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("--search", type=int, required=True, metavar="N",
@@ -304,6 +317,10 @@ def _add_replay_parser(sub) -> None:
     p.add_argument("--axis", type=int, help="another split axis")
     p.add_argument("--region", type=int, help="another region (at that iteration)")
     p.add_argument("--seed", type=int, default=0, help="seed for newly sampled candidates (default: 0)")
+    p.add_argument("--split-window", type=int, metavar="K",
+                   help="pool the last K batches of the search's convergence window, importance-weighted (1: its "
+                   "own batch alone), as far as the record holds them (--record-batches all: every batch; searches: "
+                   "those the recorded search pooled) (default: the recorded run's)")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the statistic along the thresholds")
     p = command("calibrate", "is a recorded split decision more than chance? Re-run the recorded test (or "
                 "another) on every search's stored left/right gradients under a null built from the same samples, "
@@ -354,9 +371,15 @@ def _add_replay_parser(sub) -> None:
     g.add_argument("--csv", metavar="FILE", help="write CSV")
     g.add_argument("--parquet", metavar="FILE", help="write Parquet (pyarrow)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
-    p = command("diff", "compare two recordings: exit 0 if identical (but for the wall clock), 1 if not")
+    p = command("diff", "compare two recordings message by message: identical (but for the wall clock), equal up "
+                "to rounding (every decision identical, computed values within some ulps: another CPU's last bits), "
+                "or different; names the first differing field, both values and the size of the difference. Exit 0 "
+                "if identical (or within --tolerance), 1 if not")
     p.add_argument("a", metavar="A.mcap")
     p.add_argument("b", metavar="B.mcap")
+    p.add_argument("--tolerance", type=float, metavar="ULPS", help="exit 0 also when every decision is identical and "
+                   f"every computed value is within ULPS ulps (the documented bound: {ULP_BOUND:.0f}; "
+                   "docs/reproducibility.md)")
 
 
 class StopNow(KeyboardInterrupt):
@@ -501,6 +524,37 @@ class ProgressPrinter:
         pass
 
 
+class DiskProjection:
+    """Once the record holds its first 10 iterations, warn (once) if, at that rate, the whole run
+    would not fit in the free space of the record's folder: a full disk stops the run cleanly
+    (exit 74) and gaps resume continues it, but a researcher would rather know at the start."""
+
+    AFTER = 10
+
+    def __init__(self, recorder: McapRecorder, total: int, command: str) -> None:
+        self.recorder, self.total, self.command, self.said = recorder, total, command, False
+
+    def record(self, event) -> None:
+        if self.said or not isinstance(event, IterationDone) or event.iteration + 1 < self.AFTER:
+            return
+        self.said = True
+        done = self.recorder.iterations_written
+        if not done or self.total <= done:
+            return
+        need = self.recorder.output.position / done * (self.total - done)
+        try:
+            free = shutil.disk_usage(self.recorder.path.parent).free
+        except OSError:
+            return
+        if need > free:
+            print(f"{self.command}: warning: at the rate of its first {done} iterations the record would need about "
+                  f"{need / 1e9:.3g} GB more and {self.recorder.path.parent} has {free / 1e9:.3g} GB free; a full disk "
+                  "stops the run cleanly (exit 74) and gaps resume continues it", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
+
+
 EXPANSION_STOPS = {
     "no valid split": "stopped: an attempt found no valid split (Algorithm 1, line 10)",
     "max splits": "stopped: --max-splits reached",
@@ -523,15 +577,22 @@ def _summary(result, elapsed: float) -> str:
     if c.env.startswith("lqr"):
         env = make_env(c.env)
         if c.algo == "gpomdp":
-            exact = expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma)
-            lines.append(f"  J of the final policy, exact: {exact:.5g}")
-        _, best = best_linear_policy(env, c.sigma, c.horizon, c.gamma)
-        lines.append(f"  J of the best linear policy, exact: {best:.5g}")
+            lines.append(f"  J of the final policy, exact: "
+                         f"{_exact(lambda: expected_return(env, result.policy.K, c.sigma, c.horizon, c.gamma))}")
+        lines.append(f"  J of the best linear policy, exact: "
+                     f"{_exact(lambda: best_linear_policy(env, c.sigma, c.horizon, c.gamma)[1])}")
     lines.append(f"  parameters: {result.policy.n_params}   regions: {result.policy.n_regions}")
     if c.algo == "gaps":
         at = f" at iterations {result.split_iterations}" if result.split_iterations else ""
         lines.append(f"  expansions: {result.n_splits}{at}; expansion {EXPANSION_STOPS[result.expansion_stopped]}")
     return "\n".join(lines)
+
+
+def _exact(value) -> str:
+    try:
+        return f"{value():.5g}"
+    except NotComputable as e:
+        return str(e)
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -652,7 +713,7 @@ def _sweep(args: argparse.Namespace) -> int:
             raise
     except SweepError as e:
         print(f"gaps sweep: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     counts = {s: sum(r.status == s for r in result.runs) for s in ("done", "failed", "interrupted", "pending")}
     print(f"gaps sweep: {counts['done']} of {len(result.runs)} runs done"
           + "".join(f", {n} {s}" for s, n in counts.items() if n and s != "done")
@@ -670,18 +731,24 @@ def _report(args: argparse.Namespace) -> int:
     try:
         result = report(args.dir, paper=args.paper, command_line=" ".join(["gaps", *sys.argv[1:]]))
     except ReportError as e:
-        print(f"gaps report: error: {e}", file=sys.stderr)
+        print(f"gaps report: error: {shown(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. a file where the figures folder goes, a read-only folder, a full disk
-        print(f"gaps report: error: cannot write {e.filename or args.dir}: {e.strerror or e}", file=sys.stderr)
+        print(f"gaps report: error: cannot write {shown(e.filename or args.dir)}: {shown(e.strerror or e)}; "
+              "the report's files are as they were", file=sys.stderr)
         return WRITE_FAILED if e.errno in WRITE_ERRNOS else 2
     for path, why in result.unreadable:
-        print(f"gaps report: left out {path}: {why}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
     for path, kept in result.duplicates:
-        print(f"gaps report: left out {path}: the same run (settings and seed) as {kept}", file=sys.stderr)
+        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}", file=sys.stderr)
+    cut = sum(row["cut_runs"] for row in result.rows)
+    if cut:
+        print(f"gaps report: {cut} runs cut short or interrupted are left out of the rows' numbers (listed in the "
+              "report; continue them with gaps resume or the same gaps sweep)", file=sys.stderr)
     folder = Path(args.dir)
-    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {folder / 'report.md'}, "
-          f"{folder / 'report.csv'}, {folder / 'report.json'}, {len(result.figures)} figures in {folder / 'figures'}")
+    print(f"gaps report: {len(result.runs)} records, {len(result.rows)} rows: {shown(folder / 'report.md')}, "
+          f"{shown(folder / 'report.csv')}, {shown(folder / 'report.json')}, {len(result.figures)} figures in "
+          f"{shown(folder / 'figures')}")
     return 0
 
 
@@ -699,7 +766,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                        options=options, command_line=["gaps", *sys.argv[1:]], quiet=args.quiet)
     except SweepError as e:
         print(f"gaps reproduce: error: {e}", file=sys.stderr)
-        return 2
+        return WRITE_FAILED if isinstance(e, SweepWriteError) else 2
     if result.interrupted:
         print(f"gaps reproduce: interrupted; run the same command again to continue ({out / SWEEP_FILE})",
               file=sys.stderr)
@@ -867,9 +934,10 @@ def _run_training(command: str, config: Config, sinks: list, printer: ProgressPr
     mcap = next((s for s in sinks if isinstance(s, McapRecorder)), None)
     stop = StopRequest()
     result, interrupted, diverged, write_error = None, False, None, None
+    watch = [DiskProjection(mcap, config.resolved().iterations, command)] if mcap is not None else []
     with stop:
         try:
-            result = train(config, stop.guard(Tee(*sinks, printer, stop)), start=start)
+            result = train(config, stop.guard(Tee(*sinks, *watch, printer, stop)), start=start)
         except TrainingDiverged as e:
             diverged = str(e)
         except RecordingWriteError as e:
@@ -935,6 +1003,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 2
         name = f"gaps {args.command}"
+        if cpu_dispatch.outcome().get("ignored"):  # a misspelt opt-out must not pass unseen
+            print(f"{name}: warning: ignored {cpu_dispatch.outcome()['ignored']} (docs/reproducibility.md)",
+                  file=sys.stderr)
         np.seterr(all="ignore")  # non-finite values are detected and reported by train()
         code = COMMANDS[args.command](args)
         sys.stdout.flush()  # here, so that a closed pipe is seen (and handled) now rather than at exit

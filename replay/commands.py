@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import io
 import json
 import math
 import sys
@@ -10,13 +11,20 @@ from pathlib import Path
 
 import numpy as np
 
-from recorders.mcap_reader import MAGIC, RecordingError
+from recorders.mcap_reader import MAGIC, RecordingError, check_integrity
+from recorders.output import OutputFile
+from recorders.platform_info import as_json as platform_json
+from recorders.platform_info import compare as compare_platforms
+from recorders.platform_info import describe as describe_platform
+from recorders.platform_info import shown as shown_platform_value
+from recorders.platform_info import summary as platform_summary
 from recorders.rerun_view import to_rerun
 
 from .calibrate import calibrate, plot_calibration
 from .diff import diff
 from .evaluation import evaluate
 from .recheck import recheck
+from .rounding import ULP_BOUND
 from .run import open_run
 from .truth import truth
 from .whatif import plot_whatif, whatif
@@ -59,6 +67,9 @@ def info_dict(run) -> dict:
         "finished": run.finished.reason if run.finished else None,
         "format_version": int(run.metadata.get("gaps.run", {}).get("format_version", 0)),
         "git_commit": run.metadata.get("gaps.run", {}).get("git_commit", ""),
+        "platform": platform_json(run.platform),
+        "platforms": [{"from_iteration": start, "numerics": p.get("numerics"), "summary": platform_summary(p) if p else None}
+                      for start, p in run.platforms] if len(run.platforms) > 1 else None,
     }
 
 
@@ -77,19 +88,34 @@ def _print_json(obj) -> None:
 
 
 def cmd_info(args) -> int:
-    with open_run(args.run) as run:
-        d = info_dict(run)
+    try:
+        with open_run(args.run) as run:
+            d = info_dict(run)
+    except RecordingError as e:  # (e.g. a chunk info needs is damaged: named as the whole file's first damage)
+        damage = check_integrity(args.run)
+        raise RecordingError(f"{args.run}: damaged: {damage}") if damage else e
+    d["damage"] = check_integrity(args.run) if d["complete"] else ""  # (a cut file was read whole: checked)
     if args.json:
         _print_json(d)
-        return 0
+        return 1 if d["damage"] else 0
     print(f"{d['path']}: {d['algo']} on {d['env']}, seed {d['seed']}")
     print(f"  iterations: {d['iterations']} of {d['iterations_configured']}   epochs: {d['epochs']}   "
           f"expansions at iterations: {d['expansions_at']}")
     print(f"  final J: {d['final_J']}   parameters: {d['parameters']}   split searches: {d['searches']} "
           f"(list them: gaps replay searches {d['path']})")
-    state = "complete" if d["complete"] else f"CUT SHORT: {d['problem']}"
+    state = f"DAMAGED: {d['damage']}" if d["damage"] else ("complete" if d["complete"] else f"CUT SHORT: {d['problem']}")
     print(f"  file: {state}; run finished: {d['finished'] or 'no (no /run/finished)'}; format {d['format_version']}")
-    return 0
+    if run.platform:
+        print(f"  platform: {platform_summary(run.platform)}")
+        print(f"  numerics: {shown_platform_value(run.platform.get('numerics', '?'))}")
+        here = compare_platforms(run.platform, describe_platform(), "it")
+        if here.same_numerics is False:
+            print(f"  here: {here.sentence}")
+    else:
+        print("  platform: not named (a record made before records named their platform)")
+    for start, p in (run.platforms if len(run.platforms) > 1 else []):
+        print(f"  from iteration {start}: {platform_summary(p) if p else 'platform not named'}")
+    return 1 if d["damage"] else 0
 
 
 def _resolve(run, args) -> int:
@@ -113,29 +139,54 @@ def cmd_policy(args) -> int:
 
 
 def cmd_recheck(args) -> int:
+    damage = check_integrity(args.run)
+    if damage:  # (what is damaged cannot be re-checked as recorded)
+        raise RecordingError(f"{args.run}: damaged: {damage}")
     with open_run(args.run) as run:
         report = recheck(run)
+    exact = getattr(args, "exact", False)
+    ok = report.exact if exact else report.ok
     if args.json:
-        _print_json(report.as_dict())
+        _print_json({**report.as_dict(), "ok": ok, "mode": "exact" if exact else "ulps"})
+        return 0 if ok else 1
+    rounding = report.rounding
+    if report.exact:
+        verdict = "every recorded decision and value reproduces exactly"
+    elif report.ok:
+        verdict = "every recorded decision reproduces exactly; values equal up to rounding"
     else:
-        verdict = "every recorded decision reproduces exactly" if report.ok else f"{len(report.differences)} differences"
-        if report.ok and report.unverifiable:
-            verdict = (f"every decision with samples reproduces exactly; {len(report.unverifiable)} attempts were "
-                       "recorded without their samples and could not be re-derived")
-        print(f"{report.path}: {report.iterations} iterations, {report.attempts} expansion attempts, {report.searches} split searches, "
-              f"{report.expansions} expansions: {verdict}")
-        print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
-        print(f"  convention: {report.convention}")
-        if report.rederived < report.iterations:
-            print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
-                  "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")
-        if report.note:
-            print(f"  note: {report.note}")
-        for d in report.differences[:50]:
-            print(f"  iteration {d.iteration}: {d.what}: {d.detail}")
-        if len(report.differences) > 50:
-            print(f"  ... and {len(report.differences) - 50} more (use --json)")
-    return 0 if report.ok else 1
+        n = rounding.n_decisions
+        verdict = f"{_count(n, 'decision')} differ{'s' if n == 1 else ''}" if n else "values differ beyond rounding"
+    if report.unverifiable and (report.ok or report.exact):
+        verdict += (f"; {_count(len(report.unverifiable), 'attempt')} recorded without samples could not be "
+                    "re-derived")
+    print(f"{report.path}: {_count(report.iterations, 'iteration')}, {_count(report.attempts, 'expansion attempt')}, "
+          f"{_count(report.searches, 'split search', 'split searches')}, {_count(report.expansions, 'expansion')}: "
+          f"{verdict}")
+    print(f"  {rounding.sentence(report.ulp_bound)}")
+    if exact and not report.exact:
+        print("  --exact: not bit for bit")
+    print(f"  platform: {report.platform}")
+    print(f"  Lemma 3.1 (left + right = parent) max relative error: {report.lemma_max_relative_error:.2e}")
+    print(f"  convention: {report.convention}")
+    if report.rederived < report.iterations:
+        print(f"  gradients re-derived from stored samples at {report.rederived} of {report.iterations} iterations "
+              "(the record keeps the batch only where a split search ran, or nowhere: --record-batches)")
+    if report.note:
+        print(f"  note: {report.note}")
+    shown = rounding.decisions + ([d for d in rounding.values if d.ulps > report.ulp_bound] if not exact
+                                  else rounding.values)
+    if shown:
+        print("  differences (recorded vs recomputed):")
+    for d in shown[:50]:
+        print(f"    {d.kind}: {d.line()}")
+    if len(shown) > 50:
+        print(f"  ... and {len(shown) - 50} more (use --json)")
+    return 0 if ok else 1
+
+
+def _count(n: int, singular: str, plural: str | None = None) -> str:
+    return f"{n} {singular if n == 1 else (plural or singular + 's')}"
 
 
 def searches_list(run) -> list[dict]:
@@ -151,6 +202,8 @@ def searches_list(run) -> list[dict]:
             "chosen_threshold": r.threshold if r.found else None,
             "p_chosen": float(r.test.rayleigh_p[r.chosen]) if r.found else None,
             "p_min": float(np.nanmin(p)) if np.isfinite(p).any() else None,
+            "pooled_iterations": None if r.pool is None else r.pool.iterations.tolist(),
+            "pool_ess": None if r.pool is None else r.pool.ess,
         })
     return out
 
@@ -161,17 +214,27 @@ def cmd_searches(args) -> int:
     if args.json:
         _print_json(rows)
         return 0
+    pooled = any(r["pooled_iterations"] is not None for r in rows)
     print(f"{'search':>6s} {'iteration':>9s} {'epoch':>5s} {'region':>6s} {'axis':>4s} {'candidates':>10s} "
-          f"{'tested':>6s} {'valid':>5s} {'chosen threshold':>16s} {'p (chosen)':>10s} {'p (min)':>9s}")
+          f"{'tested':>6s} {'valid':>5s} {'chosen threshold':>16s} {'p (chosen)':>10s} {'p (min)':>9s}"
+          + (f" {'pooled':>7s} {'ESS':>8s}" if pooled else ""))
     for r in rows:
         chosen = "-" if r["chosen_threshold"] is None else f"{r['chosen_threshold']:.6g}"
         p = "-" if r["p_chosen"] is None else f"{r['p_chosen']:.3g}"
         p_min = "-" if r["p_min"] is None else f"{r['p_min']:.3g}"
+        pool = "" if not pooled else (f" {len(r['pooled_iterations']):7d} {r['pool_ess']:8.1f}"
+                                      if r["pooled_iterations"] is not None else f" {'-':>7s} {'-':>8s}")
         print(f"{r['search']:6d} {r['iteration']:9d} {r['epoch']:5d} {r['region']:6d} {r['axis']:4d} {r['candidates']:10d} "
-              f"{r['tested']:6d} {r['valid']:5d} {chosen:>16s} {p:>10s} {p_min:>9s}")
+              f"{r['tested']:6d} {r['valid']:5d} {chosen:>16s} {p:>10s} {p_min:>9s}{pool}")
     if not rows:
         print("no split searches recorded")
     return 0
+
+
+def _iterations_text(iterations: list[int]) -> str:
+    if not iterations:
+        return "its own batch only"
+    return f"iterations {iterations[0]}..{iterations[-1]}" if len(iterations) > 1 else f"iteration {iterations[0]}"
 
 
 def cmd_whatif(args) -> int:
@@ -181,7 +244,7 @@ def cmd_whatif(args) -> int:
     with open_run(args.run) as run:
         w = whatif(run, args.search, alpha=args.alpha, split_test=args.split_test, correction=args.split_correction,
                    candidates=args.candidates, all_states=args.all_states,
-                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed)
+                   grid=args.grid, axis=args.axis, region=args.region, seed=args.seed, window=args.split_window)
     if args.plot:
         plot_whatif(w, args.plot)
     d = w.as_dict()
@@ -192,6 +255,12 @@ def cmd_whatif(args) -> int:
           f"alpha {d['alpha']}, {d['candidate_set']}")
     print(f"  test: {d['recorded_split_test']} / correction {d['recorded_correction']} recorded, "
           f"{d['split_test']} / {d['correction']} in the what-if")
+    if d["recorded_pooled_iterations"] or d["pooled_iterations"]:
+        print(f"  pooled batches: {_iterations_text(d['recorded_pooled_iterations'])} recorded, "
+              f"{_iterations_text(d['pooled_iterations'])} in the what-if (window {d['split_window']}"
+              + (f", ESS {d['pool_ess']:.1f}" if d["pool_ess"] is not None else "") + ")")
+    if d["window_note"]:
+        print(f"  note: {d['window_note']}")
     print(f"  {'':10s} {'candidates':>10s} {'valid':>6s} {'split at':>12s} {'||g_l||+||g_r||':>16s}")
     for name in ("recorded", "what_if"):
         s = d[name]
@@ -302,14 +371,22 @@ def refuse_a_record(target: Path, what: str) -> None:
 def cmd_export(args) -> int:
     target = Path(args.csv or args.parquet)
     refuse_a_record(target, "a table")
-    if target.exists() and not args.force:
-        raise FileExistsError(f"{target} exists; refusing to overwrite it (use --force)")
-    with open_run(args.run) as run:
-        table = run.scalars()
-    if args.csv:
-        table.to_csv(target, index=False)
-    else:
-        table.to_parquet(target, index=False)
+    output = OutputFile.create(target, force=args.force)  # (refuses a folder, an existing file without --force)
+    try:
+        with open_run(args.run) as run:
+            table = run.scalars()
+        data = io.BytesIO()
+        if args.csv:
+            data.write(table.to_csv(index=False).encode())
+        else:
+            table.to_parquet(data, index=False)
+        try:  # written beside the target and renamed into place: a full disk leaves nothing behind
+            output.write(data.getbuffer())
+            output.publish()
+        except OSError as e:
+            raise OSError(e.errno, f"{e.strerror or e}; nothing was written", str(target)) from None
+    finally:
+        output.close()
     if not args.json:
         print(f"wrote {target}: {len(table)} iterations x {len(table.columns)} columns")
     else:
@@ -318,20 +395,37 @@ def cmd_export(args) -> int:
 
 
 def cmd_diff(args) -> int:
+    tolerance = getattr(args, "tolerance", None)
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"--tolerance must be a finite number of ulps, 0 or more (the documented bound: "
+                         f"{ULP_BOUND:.0f}); got {tolerance}")
     result = diff(args.a, args.b)
+    ok = result.identical if tolerance is None else result.within(tolerance)
     if args.json:
-        _print_json(result.as_dict())
-    elif result.identical:
+        _print_json({**result.as_dict(), "ok": ok, "tolerance_ulps": tolerance})
+        return 0 if ok else 1
+    where = ("the run's start" if result.iteration is not None and result.iteration < 0
+             else f"iteration {result.iteration}")
+    if result.identical:
         print("identical (every message but the wall clock)")
+    elif not result.config_differences and not result.rounding.decisions:
+        bound = ULP_BOUND if tolerance is None else tolerance
+        verdict = "equal up to rounding" if result.rounding.within(bound) else "different beyond rounding"
+        print(f"{verdict}: {result.rounding.sentence(bound)}")
+        print(f"  first at {where}, topic {result.topic}: {result.detail}")
+        if tolerance is None and result.equal_up_to_rounding:
+            print(f"  (not bit for bit: exit 1; --tolerance {ULP_BOUND:.0f} accepts values within that many ulps)")
     else:
-        where = "the run's start" if result.iteration is not None and result.iteration < 0 else f"iteration {result.iteration}"
         print(f"different: first at {where}, topic {result.topic}: {result.detail}")
+        if result.rounding.decisions or result.rounding.values:
+            print(f"  {result.rounding.sentence(ULP_BOUND if tolerance is None else tolerance)}")
         for key, (x, y) in (result.config_differences or {}).items():
             print(f"  setting {key}: {x!r} vs {y!r}")
-    if not args.json:
-        for key, (x, y) in (result.neutral_differences or {}).items():
-            print(f"  setting {key}: {x!r} vs {y!r} (cannot change results: not a difference)")
-    return 0 if result.identical else 1
+    for key, (x, y) in (result.neutral_differences or {}).items():
+        print(f"  setting {key}: {x!r} vs {y!r} (cannot change results: not a difference)")
+    if result.platform:
+        print(f"  platform: {result.platform}")
+    return 0 if ok else 1
 
 
 def cmd_to_rerun(args) -> int:

@@ -41,30 +41,38 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
-from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, Message, Metadata
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.stream_reader import StreamReader
 
-from gaps.config import Config, ConfigError
+from gaps.config import RECORDED_WHEN_CHANGED, Config, ConfigError
 from gaps.envs import make_env
 from gaps.events import IterationDone, RunStarted, SplitApplied, Tee
 from gaps.optim import scheduled_step
-from gaps.train import TrainState, initial_state, new_convergence_test, new_optimizer, split_test_settings, train
+from gaps.pooling import WindowBatch
+from gaps.rollout import rollout
+from gaps.train import (ROLLOUT_STREAM, TrainState, initial_state, iteration_rng, new_convergence_test, new_optimizer,
+                        split_test_settings, train)
 from recorders import codec
-from recorders.mcap_reader import RECORD_SIZE_LIMIT, iter_records, open_indexed, open_mcap
+from recorders.mcap_reader import RECORD_SIZE_LIMIT, RecordCut, check_integrity, iter_records, open_indexed, open_mcap
 from recorders.mcap_recorder import McapRecorder, git_state
 from recorders.output import OutputBusy, OutputExists, OutputFile
 from recorders.schema import (
     CLASSES,
     FORMAT_VERSION,
     ITERATION_TOPICS,
+    NS_PER_ITERATION,
     REQUIRED_ITERATION_TOPICS,
     TOPICS,
     FormatError,
     log_time,
 )
 
+from recorders.platform_info import compare as compare_platforms
+from recorders.platform_info import describe as describe_platform
+
 from .recheck import _compare, check_attempt
+from .rounding import ULP_BOUND, Discrepancy, RoundingSummary
 from .run import rebuild_policy, recompute
 
 
@@ -98,7 +106,8 @@ class _Group:
 
 def _groups(path: Path, metadata: dict):
     """Every message of the record in file order, grouped by log_time; CRC-checked. A cut (a
-    crash) ends the groups; damage is an error."""
+    crash: the file ends inside its last record) ends the groups; damage anywhere before the end
+    is an error (`recorders.mcap_reader.iter_records` tells the two apart)."""
     topics: dict[int, str] = {}
     group: _Group | None = None
     with open_mcap(path) as stream:
@@ -118,14 +127,10 @@ def _groups(path: Path, metadata: dict):
                             yield group
                         group = _Group(record.log_time)
                     group.messages.append((topic, record.log_time, record.publish_time, record.data))
-        except CRCValidationError:
-            raise ResumeError(f"{path}: CRC check failed: the record is damaged, not just cut short") from None
-        except UnicodeDecodeError:  # (in a record outside the chunks, which no CRC covers)
-            raise ResumeError(f"{path}: a text field that is not UTF-8: the record is damaged, not just cut short") from None
-        except (EndOfFile, RecordLengthLimitExceeded, InvalidMagic, McapError, ValueError, struct.error):
-            pass  # cut short (a crash): every complete chunk before the cut was read
-        except FormatError as e:
-            raise ResumeError(f"{path}: {e}") from None
+        except RecordCut:
+            pass  # cut short (a crash): every record before the cut was read, and is intact
+        except FormatError as e:  # (DamagedRecord among them) damage before the end: not a cut
+            raise ResumeError(f"{path}: damaged, not just cut short: {e}; nothing was changed") from None
     if group is not None:
         yield group
 
@@ -252,6 +257,9 @@ def _refuse_finished(source: Path, iterations: int | None) -> None:
         raise ResumeError(f"{source}: the run diverged ({finished[0].message}); continuing it would diverge again")
     wanted = iterations if iterations is not None else json.loads(started[0].config_json).get("iterations")
     if reason == "iterations" and isinstance(wanted, int) and wanted <= done:
+        damage = check_integrity(source)
+        if damage:
+            raise ResumeError(f"{source}: damaged: {damage}; nothing was changed")
         raise NothingToResume(f"{source} is complete ({done} iterations); nothing to do "
                               "(--iterations N continues it further)")
 
@@ -259,7 +267,7 @@ def _refuse_finished(source: Path, iterations: int | None) -> None:
 def _check_config(started: RunStarted, started_message, source: Path) -> None:
     """Refuse records whose rules this version would not follow exactly."""
     recorded = json.loads(started_message.config_json)
-    missing = {f.name for f in fields(Config)} - set(recorded)
+    missing = {f.name for f in fields(Config)} - set(recorded) - set(RECORDED_WHEN_CHANGED)
     if missing:
         raise ResumeError(f"{source}: made by an older gaps-toolkit (its config lacks {', '.join(sorted(missing))}); "
                           "continuing it with this version would not be exact")
@@ -294,6 +302,13 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
         except ConfigError as e:
             raise ResumeError(str(e)) from None
     notes = []
+    where = compare_platforms(metadata.get("gaps.platform"), describe_platform())
+    if where.same_numerics is not True:
+        notes.append(f"{where.sentence}; the continued iterations are computed with this machine's, so the record "
+                     "equals an uninterrupted run on this machine only if that run computed the recorded iterations "
+                     "the same (docs/reproducibility.md)")
+    elif where.same_cpu is False:
+        notes.append(where.sentence)
     record_dtype = {"<f8": "float64", "<f4": "float32"}.get(started_message.record_dtype, "float64")
     if record_dtype == "float32":
         notes.append("the record stores states and actions in float32: resuming is exact (it needs only "
@@ -320,9 +335,10 @@ def _copy_and_rebuild(source: Path, output: OutputFile, iterations: int | None,
         entry = {
             "source_digest": file_digest(source), "resumed_at_iteration": kept,
             "command_line": " ".join(command_line), "unix_time_ns": time.time_ns(),
-            "source_versions": metadata.get("gaps.versions", {}), **git_state(),
+            "source_versions": metadata.get("gaps.versions", {}), "source_platform": metadata.get("gaps.platform", {}),
+            **git_state(),
         }
-        resumed_from = json.loads(run_meta.get("resumed_from", "[]")) + [entry]
+        resumed_from = _earlier_resumes(run_meta.get("resumed_from", "[]")) + [entry]
         recorder.write_run_metadata({**run_meta, "config_json": json.dumps(config.to_dict(), sort_keys=True),
                                      "compression": compression, "resumed_from": json.dumps(resumed_from, sort_keys=True)})
     except BaseException:
@@ -347,10 +363,13 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     window = config.convergence_window
     gradients: deque[bytes] = deque(maxlen=window)
     updates: deque[bytes] = deque(maxlen=2)
+    # (iteration, /iteration/batch or None, /iteration/update) of the last split_window iterations
+    recent: deque[tuple[int, bytes | None, bytes]] = deque(maxlen=max(config.split_window, 1))
     last: _Group | None = None
     k = 0
     for group in groups:
         if group.log_time != log_time(k) or not set(REQUIRED_ITERATION_TOPICS) <= group.topics:
+            _check_the_rest(source, k, group, groups)
             break  # the incomplete last iteration, or the old run's evaluation and end
         for topic, t, publish, data in group.messages:
             recorder.copy_message(topic, t, publish, data)
@@ -359,6 +378,7 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
         J.append(_decode("/iteration/scalars", scalars).J)
         gradients.extend(group.of("/iteration/gradient"))
         updates.extend(group.of("/iteration/update"))
+        recent.append((k, next(iter(group.of("/iteration/batch")), None), group.of("/iteration/update")[0]))
         if group.of("/split/search"):
             attempts.append(k)
         splits.extend(codec.decode_split_applied(_decode("/split/applied", d)) for d in group.of("/split/applied"))
@@ -370,8 +390,61 @@ def _copy(source: Path, groups, first: _Group, started: RunStarted, config: Conf
     if k == 0:
         return initial_state(config, env), 0
     state = _rebuild(started, config, k, J, splits, attempts, [_decode("/iteration/gradient", g) for g in gradients])
-    _check_tail(source, started, config, state, last, [_decode("/iteration/update", u) for u in updates], splits, notes)
+    state.window.extend(_redraw_window(started, config, env, state, recent, splits))
+    recorder.continue_window(started, [(w.iteration, w.batch) for w in state.window])
+    tail_window = _tail_window(started, config, k, attempts, recent, last)
+    _check_tail(source, started, config, state, last, [_decode("/iteration/update", u) for u in updates], splits, notes,
+                tail_window)
     return state, k
+
+
+def _recent_params(recent, j: int) -> np.ndarray:
+    (update,) = [u for i, _, u in recent if i == j]
+    return codec.decode_update(_decode("/iteration/update", update), f"iteration {j}")["params_before"]
+
+
+def _redraw_window(started: RunStarted, config: Config, env, state: TrainState, recent, splits) -> list[WindowBatch]:
+    """The convergence window's batches the next pooled search will use (`TrainState.window`),
+    drawn again from their seed streams with the recorded parameters that drew them: exact, and
+    independent of what the record kept (--record-batches, --record-dtype float32)."""
+    if config.algo != "gaps" or config.split_window <= 1 or not state.expanding:
+        return []
+    n = state.iteration
+    out = []
+    for j in range(max(state.since, n - config.split_window + 1), n):
+        params = _recent_params(recent, j)
+        policy = rebuild_policy(started, params, _partition_after(started, splits, j))
+        batch = rollout(env, policy, config.batch, config.horizon, iteration_rng(config.seed, j, ROLLOUT_STREAM))
+        out.append(WindowBatch(j, batch, params))
+    return out
+
+
+def _tail_window(started: RunStarted, config: Config, n: int, attempts: list[int], recent, last: _Group):
+    """The earlier batches of a pooled attempt at the last complete iteration, from the record
+    (their own /iteration/batch or the attempt's /split/batch); None if it lacks one."""
+    if config.split_window <= 1 or not attempts or attempts[-1] != n - 1:
+        return []
+    since = attempts[-2] + 1 if len(attempts) > 1 else 0
+    kept = {int(m.iteration): m for m in (_decode("/split/batch", d) for d in last.of("/split/batch"))}
+    out = []
+    for j in range(max(since, n - config.split_window), n - 1):
+        (own,) = [b for i, b, _ in recent if i == j]
+        msg = _decode("/iteration/batch", own) if own is not None else kept.get(j)
+        if msg is None:
+            return None
+        out.append(WindowBatch(j, codec.decode_batch(msg, f"iteration {j}"), _recent_params(recent, j)))
+    return out
+
+
+def _check_the_rest(source: Path, k: int, group: _Group, rest) -> None:
+    """After the last complete iteration (k - 1) a record holds only the run's end, at iteration
+    k's log time, or -- its last group -- an incomplete iteration k. Messages of any other
+    iteration there mean that iterations are missing from the middle: damaged, not cut."""
+    for g in (group, *rest):
+        if g.log_time != log_time(k) or (g is not group and g.topics & set(ITERATION_TOPICS)):
+            raise ResumeError(f"{source}: damaged, not just cut short: iteration {k} is missing or incomplete, "
+                              f"yet messages of iteration {g.log_time // NS_PER_ITERATION - 1} follow; "
+                              "nothing was changed")
 
 
 def _rebuild(started: RunStarted, config: Config, n: int, J: list[float], splits: list[SplitApplied],
@@ -414,12 +487,17 @@ def _partition_after(started: RunStarted, splits: list[SplitApplied], k: int):
 
 
 def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainState, last: _Group,
-                updates: list, splits: list[SplitApplied], notes: list[str]) -> None:
+                updates: list, splits: list[SplitApplied], notes: list[str], window) -> None:
     """Re-check the last complete iteration; set the policy and optimizer of `state` from it."""
     n = state.iteration
     parts = {topic: _decode(topic, data) for topic, _, _, data in last.messages if topic in ITERATION_TOPICS}
     it = codec.decode_iteration(parts)
-    found: list[str] = []
+    found: list[Discrepancy] = []
+    k = n - 1
+
+    def cmp(a, b, path, kind=None):
+        _compare(a, b, path, found, k, "iteration", kind)
+
     # The policy and optimizer after the last update.
     state.policy = rebuild_policy(started, it.params_after, _partition_after(started, splits, n))
     state.optimizer = new_optimizer(config, len(it.params_after))
@@ -432,7 +510,7 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
     if n >= 2:
         previous = codec.decode_update(updates[0], f"iteration {n - 2}")
         before.load_state(previous["optimizer_state"], len(it.params_before))
-        _compare(previous["params_after"], it.params_before, "parameters (previous params_after vs params_before)", found)
+        cmp(previous["params_after"], it.params_before, "parameters (previous params_after vs params_before)", "decision")
     split = next((s for s in splits if s.iteration == n - 1), None)
     params = it.params_before
     if split is not None:
@@ -440,27 +518,41 @@ def _check_tail(source: Path, started: RunStarted, config: Config, state: TrainS
         params = np.concatenate([params, params[split.region * p:(split.region + 1) * p]])
         before.grow(np.arange(split.region * p, (split.region + 1) * p))
     before.step_size = scheduled_step(config.step_size, config.step_schedule, n - 1)
-    _compare(it.step_size, before.step_size, "step size", found)
-    _compare(it.params_after, before.step(params, it.grad_applied), "update (params_after)", found)
-    _compare(it.optimizer_state, before.state(), "optimizer state", found)
+    cmp(it.step_size, before.step_size, "step size", "decision")
+    cmp(it.params_after, before.step(params, it.grad_applied), "update (params_after)", "decision")
+    cmp(it.optimizer_state, before.state(), "optimizer state", "decision")
     if not last.of("/split/search"):  # (an attempt restarts the window after its statistic was recorded)
-        _compare(it.convergence_statistic, state.convergence.statistic(), "convergence statistic", found)
+        cmp(it.convergence_statistic, state.convergence.statistic(), "convergence statistic", "value")
     # Its gradient and split decision, re-derived from the stored batch.
     if it.batch is not None and _float64_batch(it):
         redone = recompute(started, it, _partition_after(started, splits, n - 1))
         for name in ("mean", "per_trajectory", "baseline"):
             recorded = {"mean": it.grad_mean, "per_trajectory": it.grad_per_trajectory, "baseline": it.baseline}[name]
-            _compare(recorded, getattr(redone.grad, name), f"gradient.{name}", found)
+            cmp(recorded, getattr(redone.grad, name), f"gradient.{name}")
         searches = [codec.decode_split_search(_decode("/split/search", d), started.split_test)
                     for d in last.of("/split/search")]
-        if searches:
-            differences, _, _ = check_attempt(started, redone, searches, split)
+        if searches and window is None:
+            notes.append(f"iteration {n - 1}: the record lacks a batch its pooled search used: the search was not re-derived")
+        elif searches:
+            differences, _, _ = check_attempt(started, redone, searches, split, window)
             found.extend(differences)
     elif it.batch is None:
         notes.append(f"iteration {n - 1} has no stored batch: its gradient was not re-derived from samples")
-    if found:
-        raise ResumeError(f"{source}: the last complete iteration ({n - 1}) does not re-check ({found[0]}); "
-                          "refusing to continue it (gaps replay recheck shows every difference)")
+    rounding = RoundingSummary.of(found)
+    if not rounding.within(ULP_BOUND):
+        worst = rounding.decisions[0] if rounding.decisions else rounding.worst
+        raise ResumeError(f"{source}: the last complete iteration ({n - 1}) does not re-check ({worst.path}: "
+                          f"{worst.detail}); refusing to continue it (gaps replay recheck shows every difference)")
+
+
+def _earlier_resumes(text: str) -> list:
+    """The record's resumed_from list; a damaged one (hand-edited: not JSON, not a list) is kept
+    as it was, as one entry, so that continuing the record loses none of its history."""
+    try:
+        earlier = json.loads(text)
+    except (ValueError, RecursionError):
+        earlier = None
+    return earlier if isinstance(earlier, list) else [{"unreadable_resumed_from": text}]
 
 
 def _float64_batch(it: IterationDone) -> bool:

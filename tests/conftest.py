@@ -2,22 +2,38 @@
 
 from __future__ import annotations
 
+import gaps  # noqa: I001 - first, as in the gaps command: pins numpy's CPU paths before numpy loads
+
 import dataclasses
 import numbers
+import platform
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
-from gaps import ListRecorder, train
+from gaps import ListRecorder, cpu_dispatch, train
 from gaps.events import Tee
 from recorders.mcap_reader import RecordingError, read_recording
 from recorders.mcap_recorder import McapRecorder
 
 WALL_CLOCK = "/run/wall_clock"
+
+
+def pytest_configure(config) -> None:
+    """The suite's expected bits (the committed sample, exact re-checks) hold on every x86-64 CPU
+    only with the pinned CPU paths: refuse to run without them, saying why."""
+    outcome = cpu_dispatch.outcome()
+    if platform.machine() in cpu_dispatch.X86_64 and outcome.get("applied") != "yes":
+        kept = [name for name in ("NPY_ENABLE_CPU_FEATURES", *cpu_dispatch.PINNED_ENVIRONMENT, cpu_dispatch.OPT_OUT)
+                if name in outcome.get("reason", "")]  # the variables that stopped the pin
+        how = f"; run them without it: env {' '.join(f'-u {n}' for n in kept)} make test" if kept else ""
+        raise pytest.UsageError("the tests need numpy's and OpenBLAS's CPU paths pinned (gaps.cpu_dispatch): "
+                                f"{outcome.get('reason', 'pin() did not run')}{how}")
 
 
 def assert_same(a, b, path: str = "event") -> None:
@@ -68,6 +84,26 @@ def assert_identical(path, reference) -> None:
             assert a == b, f"{topic} message {i} differs"
 
 
+def cli_in_process(capsys, *args: str) -> tuple[int, str, str]:
+    """The `gaps` command line in this process (fast): (exit code, stdout, stderr)."""
+    from replay.cli import main  # noqa: PLC0415
+
+    try:
+        code = main(list(args))
+    except SystemExit as e:  # argparse errors
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def write_events(path, events) -> None:
+    """A record of `events` as `gaps.train` would have emitted them (e.g. tampered copies)."""
+    rec = McapRecorder(path, command_line=["test"])
+    for e in events:
+        rec.record(e)
+    rec.close()
+
+
 def record_run(config, path) -> ListRecorder:
     """Train `config` into the record `path`; returns the live events beside it."""
     live = ListRecorder()
@@ -77,6 +113,18 @@ def record_run(config, path) -> ListRecorder:
     finally:
         rec.close()
     return live
+
+
+def record_config(config: dict, path: Path, **options) -> Path:
+    """Train Config(**config) into the record `path` (McapRecorder options: record_batches, ...)."""
+    from gaps import Config  # noqa: PLC0415
+
+    rec = McapRecorder(path, command_line=["test"], **options)
+    try:
+        train(Config(**config), rec)
+    finally:
+        rec.close()
+    return path
 
 
 def wait_for_iterations(path: Path, n: int, timeout: float = 60.0) -> int:

@@ -67,7 +67,8 @@ def test_independent_read_with_plain_mcap_and_protobuf(lqr2d_run):
         reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
         summary = reader.get_summary()
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert topics == {t: f"gaps.record.v1.{kind}" for t, kind in TOPICS.items()}
+        # (/split/batch: only pooled searches of a run with --record-batches searches write it)
+        assert topics == {t: f"gaps.record.v1.{kind}" for t, kind in TOPICS.items() if t != "/split/batch"}
         assert all(s.encoding == "protobuf" for s in summary.schemas.values())
         counts: dict[str, int] = {}
         first_states = None
@@ -84,7 +85,7 @@ def test_independent_read_with_plain_mcap_and_protobuf(lqr2d_run):
     assert counts["/iteration/scalars"] == counts["/iteration/batch"] == len(iterations)
     assert counts["/split/search"] == sum(isinstance(e, SplitSearched) for e in events)
     np.testing.assert_array_equal(first_states, iterations[0].batch.states)
-    assert set(metadata) == {"gaps.run", "gaps.versions"}
+    assert set(metadata) == {"gaps.run", "gaps.versions", "gaps.platform"}
 
 
 def test_rerun_mcap_check_accepts_the_file(lqr2d_run):
