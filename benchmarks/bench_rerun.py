@@ -71,31 +71,40 @@ def children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def cli(iterations: int, repeats: int, folder: str) -> None:
+def cli(iterations: int, repeats: int, folder: str, baseline: Path | None = None) -> None:
+    """The three variants, alternated round by round; with `baseline` (another checkout of the
+    project, e.g. the commit before a change) its three too, in the same rounds."""
     variants = {"no recording": ["--no-record"], "MCAP only": ["--no-rerun"], "MCAP + Rerun (default)": []}
+    trees = {"this checkout": REPO, **({f"baseline {baseline}": baseline} if baseline else {})}
     base = [sys.executable, "-m", "replay.cli", "train", "--env", "lqr1d", "--algo", "gaps", "--iterations",
             str(iterations), "--seed", "0", "--quiet", "--force", "--out", os.path.join(folder, "run")]
-    wall = {k: [] for k in variants}
-    cpu = {k: [] for k in variants}
-    subprocess.run(base + ["--iterations", "5"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+
+    def run(tree: Path, extra: list[str]) -> tuple[float, float]:
+        env = {**os.environ, "PYTHONPATH": str(tree)}  # (and cwd: `-m replay.cli` is the tree's)
+        c0, t0 = children_cpu(), time.perf_counter()
+        subprocess.run(base + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tree, env=env)
+        return time.perf_counter() - t0, children_cpu() - c0
+
+    runs = {(t, k): [] for t in trees for k in variants}
+    for tree in trees.values():
+        run(tree, ["--iterations", "5"])
+    load0 = os.getloadavg()[0]
     for _ in range(repeats):
-        for name, extra in variants.items():
-            c0, t0 = children_cpu(), time.perf_counter()
-            subprocess.run(base + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
-            wall[name].append(time.perf_counter() - t0)
-            cpu[name].append(children_cpu() - c0)
-    w = {k: statistics.median(v) for k, v in wall.items()}
-    c = {k: statistics.median(v) for k, v in cpu.items()}
-    none, mcap, both = (w[k] for k in variants)
-    print(f"gaps train --env lqr1d --algo gaps --iterations {iterations}, median of {repeats} alternated runs "
-          f"(load {os.getloadavg()[0]:.2f}):")
-    for k in variants:
-        print(f"  {k:24s} wall {w[k]:6.2f} s (x{w[k] / none:4.2f})   CPU incl. children {c[k]:6.2f} s "
-              f"(x{c[k] / c['no recording']:4.2f})")
-    ratio = {k: statistics.median(a / b for a, b in zip(cpu[k], cpu["no recording"])) for k in variants}
-    print(f"  CPU, median of the per-round ratios: MCAP only x{ratio['MCAP only']:.3f} (target <= x1.10), default "
-          f"x{ratio['MCAP + Rerun (default)']:.3f} (target <= x1.20); the Rerun part "
-          f"+{(c['MCAP + Rerun (default)'] - c['MCAP only']) / c['no recording']:.3f} of no recording")
+        for t, tree in trees.items():
+            for name, extra in variants.items():
+                runs[(t, name)].append(run(tree, extra))
+    print(f"gaps train --env lqr1d --algo gaps --iterations {iterations}, median of {repeats} alternated rounds "
+          f"(load {load0:.2f} -> {os.getloadavg()[0]:.2f}):")
+    for t in trees:
+        none = runs[(t, "no recording")]
+        print(f"  {t}:")
+        for k in variants:
+            r = runs[(t, k)]
+            wall, cpu = statistics.median(x[0] for x in r), statistics.median(x[1] for x in r)
+            ratio = statistics.median(a[1] / b[1] for a, b in zip(r, none))
+            target = {"MCAP only": " (target <= x1.10)", "MCAP + Rerun (default)": " (target <= x1.20)"}.get(k, "")
+            print(f"    {k:24s} wall {wall:6.2f} s   CPU incl. children {cpu:6.2f} s: x{ratio:.3f}{target}; rounds "
+                  + ", ".join(f"x{a[1] / b[1]:.2f}" for a, b in zip(r, none)))
     size = os.path.getsize(os.path.join(folder, "run.rrd"))
     print(f"  .rrd size {size / 1e6:.2f} MB ({size / iterations / 1e3:.2f} kB/iteration)")
 
@@ -154,13 +163,17 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--ant-iterations", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--baseline", type=Path, metavar="DIR", help="another checkout (e.g. `git worktree add DIR "
+                        "REV`) measured in the same rounds")
+    parser.add_argument("--cli-only", action="store_true", help="only part 1")
     args = parser.parse_args()
     lqr_events = ListRecorder()
     train(Config(env="lqr1d", algo="gaps", iterations=2, seed=0), lqr_events)
     start = [e for e in lqr_events.events if not isinstance(e, RunFinished)][0]
     with tempfile.TemporaryDirectory() as folder:
-        cli(args.iterations, args.repeats, folder)
-        ant(args.ant_iterations, folder, start)
+        cli(args.iterations, args.repeats, folder, args.baseline)
+        if not args.cli_only:
+            ant(args.ant_iterations, folder, start)
 
 
 if __name__ == "__main__":

@@ -898,15 +898,15 @@ def _train(args: argparse.Namespace) -> int:
 
 def _serve_until_interrupted(viewer, code: int, command: str = "gaps train") -> int:
     """After the run: the web viewer keeps the live view until Ctrl-C."""
-    print(f"{command}: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)
-    with _StopOnSignal():
-        try:
+    try:
+        with _StopOnSignal():
+            print(f"{command}: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)
             while viewer.running():
                 time.sleep(0.5)
-        except KeyboardInterrupt:
-            print("", file=sys.stderr)
-        finally:
-            viewer.stop()
+    except KeyboardInterrupt:  # (also one that came before the loop began)
+        print("", file=sys.stderr)
+    finally:
+        viewer.stop()
     return code
 
 

@@ -24,9 +24,8 @@ import rerun.chunk as rc
 
 from conftest import wait_for_iterations
 from gaps import Config, train
-from gaps.events import IterationDone, RunStarted, Tee
+from gaps.events import IterationDone, RunStarted
 from recorders.mcap_reader import RecordFollower, read_recording
-from recorders.mcap_recorder import McapRecorder
 from recorders.rerun_live import follow, grpc_url
 from recorders.rerun_recorder import RerunRecorder
 from recorders.rerun_view import _free_port, rerun_cli, stale_reason, to_rerun

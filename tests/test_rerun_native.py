@@ -13,7 +13,6 @@ os.environ.setdefault("CI", "1")
 
 import numpy as np
 import pyarrow as pa
-import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.chunk as rc
