@@ -268,3 +268,33 @@ def test_a_fresh_view_is_served_as_it_is(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert stale_reason(Path(f"{out}.rrd"), Path(f"{out}.mcap")) == ""
+
+
+def test_a_sweep_streams_every_run_as_its_own_recording(tmp_path, sink):
+    from replay.sweep import RecordOptions, plan, sweep
+
+    specs = plan(["lqr1d", "lqr2d"], ["gaps"], [0, 1], {"iterations": 30}, tmp_path / "runs")
+    result = sweep(specs, tmp_path / "runs", workers=2, options=RecordOptions(live=sink.url), quiet=True)
+    assert [r.status for r in result.runs] == ["done"] * 4
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            recordings = rc.RrdReader(sink.saved).recordings() if sink.saved.exists() else []
+        if len(recordings) == 4:
+            break
+        time.sleep(0.5)
+    assert sorted(r.application_id for r in recordings) == ["gaps lqr1d gaps"] * 2 + ["gaps lqr2d gaps"] * 2
+    names = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = rc.RrdReader(sink.saved)
+        for entry in recordings:
+            for chunk in reader.stream(store=entry):
+                if chunk.entity_path == "/__properties":
+                    names += [r.get("RecordingInfo:name") for r in chunk.to_record_batch().to_pylist()]
+    assert sorted(n[0] for n in names if n) == ["lqr1d/gaps/seed0", "lqr1d/gaps/seed1", "lqr2d/gaps/seed0",
+                                                "lqr2d/gaps/seed1"]
+    for spec in specs:  # and every run's files are as without a viewer
+        assert stale_reason(spec.path.with_suffix(".rrd"), spec.path) == ""
+    assert "live" not in (tmp_path / "runs" / "sweep.json").read_text()
