@@ -77,12 +77,14 @@ def cli(iterations: int, repeats: int, folder: str, baseline: Path | None = None
     variants = {"no recording": ["--no-record"], "MCAP only": ["--no-rerun"], "MCAP + Rerun (default)": []}
     trees = {"this checkout": REPO, **({f"baseline {baseline}": baseline} if baseline else {})}
     base = [sys.executable, "-m", "replay.cli", "train", "--env", "lqr1d", "--algo", "gaps", "--iterations",
-            str(iterations), "--seed", "0", "--quiet", "--force", "--out", os.path.join(folder, "run")]
+            str(iterations), "--seed", "0", "--quiet", "--force"]
 
     def run(tree: Path, extra: list[str]) -> tuple[float, float]:
         env = {**os.environ, "PYTHONPATH": str(tree)}  # (and cwd: `-m replay.cli` is the tree's)
+        out = os.path.join(folder, "run" if tree == REPO else "baseline")
         c0, t0 = children_cpu(), time.perf_counter()
-        subprocess.run(base + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tree, env=env)
+        subprocess.run(base + ["--out", out] + extra, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                       cwd=tree, env=env)
         return time.perf_counter() - t0, children_cpu() - c0
 
     runs = {(t, k): [] for t in trees for k in variants}
