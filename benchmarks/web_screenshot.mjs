@@ -4,6 +4,9 @@
 //
 //   node benchmarks/web_screenshot.mjs PAGE_URL OUT.png [--data DATA_URL] [--width 1600] [--height 1000] [--timeout 90]
 //                                      [--settle 5] [--time K]   (K: scrub the time cursor to iteration K after drawing)
+//                                      [--again S --out2 OUT2.png]  (a second screenshot of the same page S seconds later)
+//                                      [--live 1]  (a page that keeps changing: no waiting for it to settle; the
+//                                                   screenshot is taken --settle seconds after the canvas shows)
 //
 // Prints one JSON line, times in seconds since navigation start:
 //   load_event_s      the page's load event
@@ -16,30 +19,18 @@
 //   changed_after_stable  whether a screenshot --settle seconds (default 5) later still differs; OUT.png is it
 // Chromium: $CHROMIUM or /usr/bin/chromium; puppeteer-core: $PUPPETEER_CORE or .web/node_modules/puppeteer-core
 // (`make web-tools` installs both).  Only 127.0.0.1 is reachable from the browser.
-import { createRequire } from "node:module";
-import path from "node:path";
 import fs from "node:fs";
-import { fileURLToPath } from "node:url";
-
-const here = path.dirname(fileURLToPath(import.meta.url));
-const candidates = [process.env.PUPPETEER_CORE, path.join(here, "..", ".web", "node_modules", "puppeteer-core")].filter(Boolean);
-const found = candidates.find((p) => fs.existsSync(p));
-if (!found) { console.error("puppeteer-core not found: set PUPPETEER_CORE or run `make web-tools`"); process.exit(3); }
-const puppeteer = createRequire(import.meta.url)(found);
+import { launch } from "./web_browser.mjs";
 
 const [url, out, ...rest] = process.argv.slice(2);
-const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null };
+const opt = { width: 1600, height: 1000, timeout: 90, data: null, settle: 5, time: null, again: null, out2: null,
+              live: 0 };
 for (let i = 0; i < rest.length; i += 2) {
   const key = rest[i].replace(/^--/, "");
-  opt[key] = key === "data" ? rest[i + 1] : Number(rest[i + 1]);
+  opt[key] = key === "data" || key === "out2" ? rest[i + 1] : Number(rest[i + 1]);
 }
 
-const browser = await puppeteer.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  args: ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
-         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", `--window-size=${opt.width},${opt.height}`],
-});
+const browser = await launch(opt.width, opt.height);
 const errors = [];
 let t0 = 0, loadEvent = null, dataEnd = opt.data ? null : 0, dataBytes = 0, canvas = null, drawn = null;
 const s = (t) => (t === null ? null : Math.round((t - t0)) / 1000);
@@ -76,6 +67,7 @@ try {
     if (canvas === null && await page.evaluate(() => document.getElementById("the_canvas_id")?.classList.contains("visible"))) {
       canvas = performance.now();
     }
+    if (canvas !== null && opt.live) break;
     if (canvas === null || dataEnd === null) continue;
     // page clock -> this process's clock: both are monotonic; measure the offset now
     const [pageNow, last, n] = await page.evaluate(() => [performance.now(), window.__frames.last, window.__frames.n]);
@@ -104,7 +96,7 @@ try {
   }
   // The picture is final when two screenshots 1 s apart are the same: stable_s is the first of them.
   let stable = null, previous = await page.screenshot({ encoding: "base64" }), previousAt = performance.now();
-  while (performance.now() < deadline) {
+  while (!opt.live && performance.now() < deadline) {
     await new Promise((r) => setTimeout(r, 1000));
     const shot = await page.screenshot({ encoding: "base64" });
     if (shot === previous) { stable = previousAt; break; }
@@ -115,9 +107,16 @@ try {
   await new Promise((r) => setTimeout(r, opt.settle * 1000));
   const second = await page.screenshot({ encoding: "base64" });
   fs.writeFileSync(out, Buffer.from(second, "base64"));
+  let againAt = null;
+  if (opt.again !== null && opt.out2) {
+    const at = performance.now();
+    await new Promise((r) => setTimeout(r, opt.again * 1000));
+    fs.writeFileSync(opt.out2, Buffer.from(await page.screenshot({ encoding: "base64" }), "base64"));
+    againAt = Math.round(performance.now() - at) / 1000;
+  }
   console.log(JSON.stringify({ load_event_s: s(loadEvent), canvas_s: s(canvas), data_received_s: s(dataEnd),
                                data_bytes: dataBytes, drawn_s: s(drawn), frames, stable_s: s(stable),
-                               changed_after_stable: first !== second,
+                               changed_after_stable: first !== second, again_after_s: againAt,
                                console_errors: errors.slice(0, 5) }));
 } finally {
   await browser.close();

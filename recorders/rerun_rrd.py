@@ -6,14 +6,17 @@ so every 2-D panel here is a *canvas*: data are mapped onto a fixed 1.6 x 1 rect
 separate x and y scales, and the frame, grid, tick marks and tick labels are drawn with it.
 Series, bars and text use Rerun's own plots (time series, bar charts), which have real axes.
 
-Per-iteration rows are buffered and sent in columns (`send_columns`), one call per entity,
-every `flush_iterations` (and `flush_seconds`, if set) and at the end. The SDK encodes the
-recording in memory (`binary_stream`); `close()` writes it whole through
-`recorders.output.OutputFile`: beside the target, every write checked, the SDK's flush bounded
-by `FLUSH_TIMEOUT`, renamed into place once complete. A .rrd is complete or absent, never cut. This module imports neither `gaps`
-nor the Rerun SDK at module level (the SDK is imported when a writer is created): `python -m recorders.rerun_rrd` is the writer
-process of `gaps train` (frames on stdin, see `rerun_recorder.write_frame`), and it starts
-reading its pipe before it imports the SDK, so the training process never waits for it.
+The Rerun data are built by `recorders.rerun_native` (arrow arrays through the SDK's native core;
+the SDK's Python classes are never imported here). Per-iteration rows are buffered and sent in
+columns, one call per entity, every `flush_iterations` (and `flush_seconds`, if set) and at the
+end. The SDK encodes the recording in memory; `close()` writes it whole through
+`recorders.output.OutputFile`: beside the target, every write checked, the SDK's flush bounded by
+`FLUSH_TIMEOUT`, renamed into place once complete. A .rrd is complete or absent, never cut. A
+writer may also stream the same recording to a live viewer (`live=`), with its own flushes.
+
+This module imports neither `gaps` nor the Rerun SDK at module level: `serve()` is the writer
+process of `gaps train` (frames on a pipe, see `write_frame`), a fork of the trainer or
+`python -m recorders.rerun_rrd`.
 """
 
 from __future__ import annotations
@@ -22,16 +25,15 @@ import errno
 import json
 import math
 import os
-import queue
 import signal
 import struct
 import sys
-import threading
 import time
 import uuid
 
 import numpy as np
 
+from . import rerun_native as rn
 from .output import OutputFile
 
 
@@ -73,6 +75,24 @@ POINT_SERIES = {  # entity -> (name, colour, marker size): one value per search
 SCALARS = ("metrics/J", "metrics/J_stderr", "metrics/J_band/upper", "metrics/J_band/lower", "metrics/grad_norm",
            "metrics/step_size", "metrics/convergence_statistic", "metrics/convergence/log10_T",
            "metrics/convergence/log10_threshold", "size/regions", "size/parameters", "metrics/J_star")
+# Drawn series that stay constant between changes: a point where the value changes, the one before it
+# (so that the line steps), and the last of each flush. A plot draws every point it is given on every
+# frame; these five would otherwise be 5 of the 12 lines of 1000 points a 1000-iteration run draws.
+# Their value at any iteration is still the latest point at or before it (as Rerun queries it).
+STEP_SERIES = frozenset({"metrics/J_star", "metrics/convergence/log10_threshold", "metrics/step_size", "size/regions",
+                         "size/parameters", "split_test/alpha"})
+
+
+def step_points(values: np.ndarray, continued: bool, final: bool) -> np.ndarray:
+    """Which points of a step series to keep (a mask): the first (unless `continued`: values[0] is the
+    last point of the previous flush), each change and the point before it, and with `final` the last."""
+    change = np.zeros(len(values), bool)
+    change[0] = not continued
+    change[1:] = values[1:] != values[:-1]
+    keep = change.copy()
+    keep[:-1] |= change[1:]
+    keep[-1] |= final
+    return keep
 
 
 def region_values(theta: np.ndarray, base_family: str, n_regions: int) -> np.ndarray:
@@ -121,6 +141,10 @@ def read_frame(stream) -> tuple[str, dict] | None:
     header, payload = stream.read(n_header), stream.read(n_payload)
     if len(header) < n_header or len(payload) < n_payload:
         return None
+    return _decode_frame(header, payload)
+
+
+def _decode_frame(header: bytes, payload: bytes) -> tuple[str, dict]:
     h = json.loads(header)
     fields, offset = dict(h["values"]), 0
     for name, dtype, shape in h["arrays"]:
@@ -247,7 +271,7 @@ class Rows:
     """Rows of one entity waiting to be sent with one `send_columns` call."""
 
     def __init__(self, kind: str) -> None:
-        self.kind = kind  # "scalars", "points", "strips", "boxes"
+        self.kind = kind  # "scalars", "points", "strips", "boxes", "dynamic"
         self.times: list[tuple] = []
         self.parts: dict[str, list] = {}
 
@@ -257,55 +281,122 @@ class Rows:
             self.parts.setdefault(name, []).append(value)
 
 
+class _Target:
+    """One recording stream the writer feeds (the file's, or a live viewer's), what waits to be sent to
+    it, and what it was last sent (canvases, images: sent again only when they change).
+
+    Per-iteration rows are sent every `flush_iterations` iterations or `flush_seconds` seconds. A live
+    target (`live=True`) gets the state view at most once per flush, the newest (and at every split)."""
+
+    def __init__(self, stream, flush_iterations: float, flush_seconds: float, live: bool = False) -> None:
+        self.stream = stream
+        self.flush_iterations, self.flush_seconds = flush_iterations, flush_seconds
+        self.live = live
+        self.rows: dict[str, Rows] = {}
+        self.scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
+        self.pending = 0
+        self.last_flush = time.monotonic()
+        self.canvas_keys: dict[str, tuple] = {}
+        self.images: dict[str, bytes] = {}
+        self.held_draw: dict | None = None  # live: the newest state view not sent yet
+        self.last_step: dict[str, tuple] = {}  # the last point of each step series (see _send_steps)
+
+    def due(self) -> bool:
+        return self.pending >= self.flush_iterations or time.monotonic() - self.last_flush >= self.flush_seconds
+
+
 # -- the writer ---------------------------------------------------------------------------------
 
 FLUSH_TIMEOUT = 60.0  # seconds the SDK may take to finish encoding the recording at close before it is an error
+LIVE_SECONDS = 1.0  # a live viewer gets the buffered rows this often (a page takes in few large chunks faster than many)
+LIVE_TIMEOUT = 10.0  # seconds a live viewer may take to accept the end of the stream (then it is left)
+
+
+def application_id(env: str, algo: str) -> str:
+    """One Rerun application per (environment, algorithm): Rerun keeps one blueprint per application,
+    and the views of an lqr1d and an lqr2d run (or of GAPS and GPOMDP) have different layouts."""
+    return f"{APPLICATION_ID} {env} {algo}"
+
+
+def recording_name(env: str, algo: str, seed) -> str:
+    return f"{env}/{algo}/seed{seed}"
 
 
 class RrdWriter:
     """Receives frames (`frame(kind, fields)`); `close()` writes the .rrd (raises OSError naming the
-    file if it cannot: then nothing is written, and an existing file stays as it was)."""
+    file if it cannot: then nothing is written, and an existing file stays as it was).
 
-    def __init__(self, path: str, *, metadata: dict, flush_seconds: float | None = None, flush_iterations: int = 1000,
-                 recording_id: str | None = None, color_by: str | int = "norm", force: bool = False) -> None:
-        import rerun as rr  # noqa: PLC0415 - only the process that writes the .rrd pays for the SDK
-        import rerun.blueprint as rrb  # noqa: PLC0415
+    path=None writes no file (a live view only). live: the gRPC URL of a viewer
+    (rerun+http://127.0.0.1:PORT/proxy) that gets the same recording as it is made, its rows at
+    least every `live_seconds`; the file's chunks do not depend on it, and a viewer that goes
+    away changes nothing in the file."""
 
-        self._rr, self._rrb = rr, rrb
+    def __init__(self, path: str | None, *, metadata: dict, flush_seconds: float | None = None,
+                 flush_iterations: int = 1000, recording_id: str | None = None, color_by: str | int = "norm",
+                 force: bool = False, live: str | None = None, live_seconds: float = LIVE_SECONDS) -> None:
+        rn.load()  # pyarrow and the SDK's native core: only the process that writes pays for them
         self.path = path
-        self._output = OutputFile.create(path, force=force)  # an existing file is held (locked) until close
-        self._stream = None
+        self._output = OutputFile.create(path, force=force) if path is not None else None  # held (locked) until close
         self.metadata = metadata or {}
         self.flush_seconds = math.inf if flush_seconds is None else flush_seconds
         self.flush_iterations = flush_iterations
         self.recording_id = recording_id
         self.color_by = color_by
-        self._rec = None
-        self._rows: dict[str, Rows] = {}
-        self._pending_iterations = 0
-        self._last_flush = time.monotonic()
-        self._canvas_keys: dict[str, tuple] = {}
-        self._images: dict[str, bytes] = {}
-        self._scalars: list[tuple[int, int, list[float]]] = []  # per iteration: (iteration, epoch, values in SCALARS order)
-        self._last_draw: dict | None = None
-        self._last_iteration = 0
+        self.live, self.live_seconds = live, live_seconds
+        self._file: _Target | None = None
+        self._live: _Target | None = None
+        self._targets: list[_Target] = []
+        self._t: _Target | None = None  # the target the frame being handled goes to
+        self._split_at = -1  # the iteration of the last split
+        self._last_iteration = -1
         self._last_epoch = 0
+        self.record_identity = ""  # which record the view shows (`recorders.mcap_reader.record_identity`)
 
     # -- frames ----------------------------------------------------------------------------------
 
     def frame(self, kind: str, f: dict) -> None:
-        getattr(self, "_" + kind)(f)
+        """Each target handles each frame on its own (its own chunking and change tracking)."""
+        handle = getattr(self, "_" + kind)
+        if kind == "start":
+            self._open_targets(f)
+        if kind == "split":  # a held state view is drawn first, with the partition it was made for
+            for t in self._targets:
+                if t.held_draw is not None:
+                    self._t, (held, t.held_draw) = t, (t.held_draw, None)
+                    self._draw(held)
+        for t in self._targets:
+            self._t = t
+            if kind == "draw" and t.live and f["iteration"] != self._split_at:
+                t.held_draw = f  # sent at the target's next flush, unless a newer one replaces it
+                continue
+            handle(f)
+
+    def _record(self, f: dict) -> None:
+        self.record_identity = str(f["identity"])
+
+    @property
+    def iterations(self) -> int:
+        """Iterations received (the last one's index + 1)."""
+        return self._last_iteration + 1
 
     def close(self) -> None:
         try:
-            if self._rec is None:
+            self._close_file()
+        finally:
+            self._close_live()
+
+    def _close_file(self) -> None:
+        try:
+            target, self._file = self._file, None
+            if target is None:
                 return
-            self._flush()
-            rec, self._rec = self._rec, None
+            self._flush(target, final=True)
+            stream = target.stream
+            stream.send_property("view", rn.values("gaps.View", record=self.record_identity, iterations=self.iterations))
             try:
-                rec.flush(timeout_sec=FLUSH_TIMEOUT)
-                rec.disconnect()  # ends the stream with the .rrd footer
-                data = self._stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT) or b""
+                stream.flush(FLUSH_TIMEOUT)
+                stream.disconnect()  # ends the stream with the .rrd footer
+                data = stream.read(flush=True, timeout=FLUSH_TIMEOUT)
             except RuntimeError as e:  # the SDK's timeout, or a failed flush
                 raise OSError(errno.ETIMEDOUT, f"the Rerun SDK did not finish the recording ({e}); nothing was written",
                               self.path) from None
@@ -317,43 +408,58 @@ class RrdWriter:
             except OSError as e:
                 raise OSError(e.errno, f"{e.strerror}; nothing was written (a view is written whole)", self.path) from None
         finally:
-            self._output.close()
+            if self._output is not None:
+                self._output.close()
+
+    def _close_live(self) -> None:
+        target, self._live = self._live, None
+        if target is None:
+            return
+        try:  # the viewer keeps what it got; one that went away (closed, crashed) does not stop anything
+            self._flush(target, final=True)
+            target.stream.flush(LIVE_TIMEOUT)
+        except RuntimeError:
+            pass
+        finally:
+            target.stream.disconnect()
 
     def discard(self) -> None:
         """Close without writing anything: no .rrd appears (an existing one stays as it was)."""
-        if self._rec is not None:
-            self._rec.disconnect()
-            self._rec = None
-            self._stream.read(flush=False)  # drained, so the SDK does not warn about dropped data
-        self._output.close()
+        if self._file is not None:
+            stream, self._file = self._file.stream, None
+            stream.disconnect()
+            stream.read(flush=False)  # drained, so the SDK does not warn about dropped data
+        if self._output is not None:
+            self._output.close()
+        self._close_live()
 
     def _times(self, iteration: int, epoch: int, search: int | None = None) -> tuple:
         return (int(iteration), int(epoch)) if search is None else (int(iteration), int(epoch), int(search))
 
     def _at(self, iteration: int, epoch: int, search: int | None = None) -> None:
-        rec = self._rec
-        rec.reset_time()
-        rec.set_time(ITERATION, sequence=int(iteration))
-        rec.set_time(EPOCH, sequence=int(epoch))
-        if search is not None:
-            rec.set_time(SEARCH, sequence=int(search))
+        times = {ITERATION: iteration, EPOCH: epoch} if search is None else {ITERATION: iteration, EPOCH: epoch,
+                                                                             SEARCH: search}
+        self._t.stream.at(**times)
+
+    def _log(self, entity: str, components: dict, *, static: bool = False) -> None:
+        self._t.stream.log(entity, components, static=static)
 
     def _buffer(self, entity: str, kind: str, times: tuple, **components) -> None:
-        rows = self._rows.get(entity)
+        t = self._t
+        rows = t.rows.get(entity)
         if rows is None or (rows.times and len(rows.times[0]) != len(times)):
             if rows is not None:  # another index set: send what is there first
-                self._send(entity, rows)
-            rows = self._rows[entity] = Rows(kind)
+                self._send(t, entity, rows)
+            rows = t.rows[entity] = Rows(kind)
         rows.add(times, **components)
 
     # -- start -----------------------------------------------------------------------------------
 
-    def _start(self, f: dict) -> None:
-        rr, rrb = self._rr, self._rrb
+    def _open_targets(self, f: dict) -> None:
         c = f["config"]
         self.dS, self.dA, self.axes = f["state_dim"], f["action_dim"], f["axes"]
         self.piecewise, self.family = f["policy_kind"] == "piecewise", f["base_family"]
-        self.iterations, self.horizon = c["iterations"], c["horizon"]
+        self.iterations_planned, self.horizon = c["iterations"], c["horizon"]
         self.threshold = c["convergence_threshold"]
         self.boxes = (f["low"], f["high"]) if self.piecewise else None
         self.J_star = f.get("J_star")
@@ -363,49 +469,61 @@ class RrdWriter:
         config_json = json.dumps(c, sort_keys=True)
         rid = self.recording_id or str(
             uuid.uuid5(uuid.NAMESPACE_URL, "gaps-run:" + json.dumps([config_json, run_meta, versions], sort_keys=True)))
-        # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
-        # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False,
-                                 batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
-        rec.set_log_time_enabled(False)
-        rec.set_log_tick_enabled(False)
-        self._stream = rec.binary_stream()  # in memory; close() writes the file whole
-        rec.send_blueprint(self._blueprint(f), make_active=False, make_default=True)
-        self._rec = rec
-        rec.send_recording_name(f"{c['env']} {c['algo']} seed {c['seed']}")
-        rec.send_property("run", _values(rr, "gaps.Run",
-            env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
+        self.run_meta, self.versions = run_meta, versions
+        app = application_id(c["env"], c["algo"])
+        if self._output is not None:
+            # One chunk per direct log call: the rare direct logs never merge by wall-clock ticks, so the
+            # chunking depends only on the frames (and on flush_seconds, if set, for the buffered columns).
+            stream = rn.Stream(app, rid, rows_per_chunk=1)
+            stream.to_memory()  # close() writes the file whole
+            self._file = _Target(stream, self.flush_iterations, self.flush_seconds)
+        if self.live is not None:
+            stream = rn.Stream(app, rid)
+            stream.connect(self.live)
+            self._live = _Target(stream, math.inf, self.live_seconds, live=True)
+        self._targets = [t for t in (self._file, self._live) if t is not None]
+
+    def _start(self, f: dict) -> None:
+        c, t = f["config"], self._t
+        run_meta, versions = self.run_meta, self.versions
+        # make_active: a viewer that drew a frame of this recording before the blueprint arrived has
+        # already made its own layout for the application; only an active blueprint replaces it.
+        t.stream.send_blueprint(self._blueprint(f), make_active=True, make_default=True)
+        t.stream.send_recording_name(recording_name(c["env"], c["algo"], c["seed"]))
+        t.stream.send_property("run", rn.values(
+            "gaps.Run", env=f["env_name"], algo=c["algo"], seed=c["seed"], state_dim=self.dS, action_dim=self.dA,
             discrete_actions=f["discrete_actions"], policy_kind=f["policy_kind"], base_family=self.family,
             params_per_region=f["params_per_region"], **run_meta))
         # Text per setting, strings as they are; other values as JSON ("null" for None), so that a
         # setting's type never changes between runs.
-        rec.send_property("config", _values(rr, "gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
-                                                                   for k, v in c.items()}))
-        rec.send_property("split_test", _values(rr, "gaps.SplitTest", **f["split_test"]))
+        t.stream.send_property("config", rn.values("gaps.Config", **{k: v if isinstance(v, str) else json.dumps(v)
+                                                                     for k, v in c.items()}))
+        t.stream.send_property("split_test", rn.values("gaps.SplitTest", **f["split_test"]))
         if versions:
-            rec.send_property("versions", _values(rr, "gaps.Versions", **{k.replace("-", "_"): v for k, v in versions.items()}))
-        for entity, (name, colour, width) in SERIES.items():
-            rec.log(entity, rr.SeriesLines(names=name, colors=[colour], widths=width), static=True)
+            t.stream.send_property("versions", rn.values("gaps.Versions", **{k.replace("-", "_"): v
+                                                                             for k, v in versions.items()}))
+        for entity, (name, colour, width) in SERIES.items():  # (averaging a step's two points would slope it)
+            self._log(entity, rn.series_lines(name, colour, width, "Off" if entity in STEP_SERIES else None),
+                      static=True)
         for entity, (name, colour, size) in POINT_SERIES.items():
-            rec.log(entity, rr.SeriesPoints(names=name, colors=[colour], marker_sizes=size), static=True)
-        rec.log("run/description", rr.TextDocument(self._description(f, run_meta, versions), media_type="text/markdown"),
-                static=True)
+            self._log(entity, rn.series_points(name, colour, size), static=True)
+        self._log("run/description", rn.text_document(self._description(f, run_meta, versions), "text/markdown"),
+                  static=True)
         if self.dS == 1:  # the band image (one row) always covers the whole canvas
-            rec.log("policy/bands", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / 2, 1.0]), static=True)
+            self._log("policy/bands", rn.transform(scale=[W / IMAGE_SHAPE[1], H / 2, 1.0]), static=True)
         if self.dS >= 2:  # the fill image always covers the whole canvas; the colour bar is fixed
-            rec.log("state/fill", rr.Transform3D(scale=[W / IMAGE_SHAPE[1], H / IMAGE_SHAPE[0], 1.0]), static=True)
+            self._log("state/fill", rn.transform(scale=[W / IMAGE_SHAPE[1], H / IMAGE_SHAPE[0], 1.0]), static=True)
             lut = (DIVERGING if self._signed() else SEQUENTIAL)[::-1][:, None, :]  # top = high
-            rec.log("state/legend/bar", rr.Transform3D(translation=[W + 0.06, 0.0, 0.0], scale=[0.05, H / len(lut), 1.0]),
-                    static=True)
-            rec.log("state/legend/bar", rr.Image(np.ascontiguousarray(np.repeat(lut, 1, axis=1)), color_model="RGBA"),
-                    static=True)
+            self._log("state/legend/bar", {**rn.transform(translation=[W + 0.06, 0.0, 0.0],
+                                                          scale=[0.05, H / len(lut), 1.0]),
+                                           **rn.image(np.ascontiguousarray(lut), "RGBA")}, static=True)
         if self.piecewise:
             hp = float(Canvas((0.0, 1.0), SEARCH_Y).cy(math.pi / 2))
-            rec.log("search/half_pi", rr.LineStrips2D([[[0.0, hp], [W, hp]]], colors=[GOLD], radii=-1.0), static=True)
+            self._log("search/half_pi", rn.line_strips([np.array([[0.0, hp], [W, hp]])], [GOLD], -1.0), static=True)
         self._at(0, 0)
-        rec.log("log", rr.TextLog(
+        self._log("log", rn.text_log(
             f"run started: {c['algo']} on {f['env_name']} (dS={self.dS}, dA={self.dA}), N={c['batch']}, H={c['horizon']}, "
-            f"{c['iterations']} iterations, seed {c['seed']}", level="INFO"))
+            f"{c['iterations']} iterations, seed {c['seed']}", "INFO"))
         if self.piecewise:
             self._log_partition(f, 0, 0)
 
@@ -431,14 +549,15 @@ class RrdWriter:
 
     # -- blueprint -------------------------------------------------------------------------------
 
-    def _blueprint(self, f: dict):
-        rrb = self._rrb
+    def _blueprint(self, f: dict) -> rn.Blueprint:
         c = f["config"]
-        no_legend = rrb.PlotLegend(visible=False)
         star = ", J* of the best linear policy (red)" if self.J_star is not None else ""
 
         def series(origin, name, contents=None, **kw):
-            return rrb.TimeSeriesView(origin=origin, contents=contents or "$origin/**", name=name, plot_legend=no_legend, **kw)
+            return rn.View("TimeSeries", origin, name, contents=contents or ["$origin/**"], legend=False, **kw)
+
+        def canvas(origin, name, x_range, y_range):
+            return rn.View("2D", origin, name, bounds=(tuple(x_range), tuple(y_range)))
 
         step = float(c["step_size"])
         views = [
@@ -446,42 +565,32 @@ class RrdWriter:
                    contents=["metrics/J", "metrics/J_band/**", "metrics/J_star"]),
             series("metrics/grad_norm", "Gradient norm |mean gradient|"),
             series("metrics/convergence", f"Convergence: log10 T; an expansion is tried once T <= {self.threshold:g} (red)"),
-            series("metrics/step_size", "Step size", axis_y=rrb.ScalarAxis(range=(0.0, 1.2 * step if step > 0 else 1.0))),
+            series("metrics/step_size", "Step size", y_range=(0.0, 1.2 * step if step > 0 else 1.0)),
             series("size", "Regions (blue) and parameters (orange)"),
         ]
         if self.piecewise:
             views += [series("split_test", "Split test per search: smallest p (grey), chosen p (gold), alpha (red)",
                              contents=["split_test/p_min", "split_test/p_chosen", "split_test/alpha"]),
                       series("split_test/valid_candidates", "Valid candidates per search")]
-        left = rrb.Vertical(*views)
         what = self._colour_what()
         if self.dS == 1:
-            middle = [rrb.Spatial2DView(origin="policy", name=f"Policy now: {what} over the state (bands: regions)",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS)),
-                      rrb.Spatial2DView(origin="trajectories", name="Trajectories of the batch (x: step t, y: state s)",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+            middle = [canvas("policy", f"Policy now: {what} over the state (bands: regions)", **BOUNDS),
+                      canvas("trajectories", "Trajectories of the batch (x: step t, y: state s)", **BOUNDS)]
         else:
             a, b = self.axes
-            middle = [rrb.Spatial2DView(origin="state", name=f"Partition now (x: s[{a}], y: s[{b}]; fill: {what})",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS_LEGEND)),
-                      rrb.Spatial2DView(origin="trajectories", name=f"Trajectories of the batch (x: s[{a}], y: s[{b}])",
-                                        visual_bounds=rrb.VisualBounds2D(**BOUNDS))]
+            middle = [canvas("state", f"Partition now (x: s[{a}], y: s[{b}]; fill: {what})", **BOUNDS_LEGEND),
+                      canvas("trajectories", f"Trajectories of the batch (x: s[{a}], y: s[{b}])", **BOUNDS)]
         right = []
         if self.piecewise:
-            right += [rrb.Spatial2DView(origin="search", name="Latest split search: mean angle per candidate (green valid, "
-                                        "red invalid, grey below: too few angles)",
-                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.2, H + 0.17])),
-                      rrb.Spatial2DView(origin="search_angles", name="Latest search: histogram of the chosen candidate's "
-                                        "angles (none valid: of the candidates' mean angles)",
-                                        visual_bounds=rrb.VisualBounds2D(x_range=BOUNDS["x_range"], y_range=[-0.1, H + 0.22]))]
-        right += [rrb.TextLogView(origin="log", name="Log"), rrb.TextDocumentView(origin="run", name="Run")]
+            right += [canvas("search", "Latest split search: mean angle per candidate (green valid, red invalid, grey "
+                             "below: too few angles)", BOUNDS["x_range"], [-0.2, H + 0.17]),
+                      canvas("search_angles", "Latest search: histogram of the chosen candidate's angles (none valid: "
+                             "of the candidates' mean angles)", BOUNDS["x_range"], [-0.1, H + 0.22])]
+        right += [rn.View("TextLog", "log", "Log"), rn.View("TextDocument", "run", "Run")]
         shares = [1.6, 1.0, 0.9, 0.7] if self.piecewise else [1.0, 1.0]
-        return rrb.Blueprint(
-            rrb.Horizontal(left, rrb.Vertical(*middle), rrb.Vertical(*right, row_shares=shares), column_shares=[1.2, 1.45, 1.15]),
-            rrb.TimePanel(timeline=ITERATION, play_state="following", state="collapsed"),
-            rrb.BlueprintPanel(state="collapsed"),
-            rrb.SelectionPanel(state="collapsed"),
-        )
+        return rn.Blueprint(rn.Container("Horizontal", [rn.Container("Vertical", views), rn.Container("Vertical", middle),
+                                                        rn.Container("Vertical", right, shares)], [1.2, 1.45, 1.15]),
+                            timeline=ITERATION)
 
     @staticmethod
     def _description(f: dict, run_meta: dict, versions: dict) -> str:
@@ -501,7 +610,6 @@ class RrdWriter:
     def _iteration(self, f: dict) -> None:
         k, epoch = f["iteration"], f["epoch"]
         self._last_iteration, self._last_epoch = k, epoch
-        when = self._times(k, epoch)
         J, se = _num(f["J"]), _num(f["J_stderr"])
         T = _num(f["convergence_statistic"])
         values = {"metrics/J": J, "metrics/J_stderr": se, "metrics/J_band/upper": J + 2 * se,
@@ -511,14 +619,16 @@ class RrdWriter:
                   "metrics/convergence/log10_threshold": math.log10(self.threshold),
                   "size/regions": float(f["regions"]), "size/parameters": float(f["parameters"]),
                   "metrics/J_star": self.J_star if self.J_star is not None else math.nan}
-        self._scalars.append((k, epoch, [values[e] for e in SCALARS]))
+        row = (k, epoch, [values[e] for e in SCALARS])
         if f.get("failed_searches"):
             self._at(k, f["batch_epoch"])
-            self._rec.log("log", self._rr.TextLog(
-                f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", level="WARN"))
-        self._pending_iterations += 1
-        if self._pending_iterations >= self.flush_iterations or time.monotonic() - self._last_flush >= self.flush_seconds:
-            self._flush()
+            self._log("log", rn.text_log(
+                f"iteration {k}: expansion attempt found no valid split ({f['failed_searches']} searches)", "WARN"))
+        t = self._t
+        t.scalars.append(row)
+        t.pending += 1
+        if t.due():
+            self._flush(t)
 
     def _regions_now(self, f: dict):
         """(low, high, values (M, C)) of the policy in the frame, boxes clipped to the visited range."""
@@ -564,11 +674,10 @@ class RrdWriter:
         band = np.clip(np.searchsorted(x1, centres, side="left"), 0, len(x1) - 1)
         row = np.where((band % 2 == 0)[:, None], np.array(BAND_A[:3], np.uint8), np.array(BAND_B[:3], np.uint8))
         self._at(*when)
-        rr = self._rr
         key = row.tobytes()
-        if self._images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
-            self._images["policy/bands"] = key
-            self._rec.log("policy/bands", rr.Image(np.ascontiguousarray(np.stack([row, row])), color_model="RGB"))
+        if self._t.images.get("policy/bands") != key:  # only when the bands moved (a split, a wider visited range)
+            self._t.images["policy/bands"] = key
+            self._log("policy/bands", rn.image(np.ascontiguousarray(np.stack([row, row])), "RGB"))
         self._buffer("policy/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(x0, np.float64),
                      high=np.asarray(x1, np.float64), value=np.asarray(v, np.float64), region=np.asarray(order, np.int64))
         self._buffer("policy/curve", "strips", when, points=canvas.xy(np.stack([xs, ys], axis=1)),
@@ -597,13 +706,12 @@ class RrdWriter:
         for m in range(len(v)):
             ids[max(r0[m], 0):min(r1[m], rows), max(c0[m], 0):min(c1[m], cols)] = m + 1
         self._at(*when)
-        rr = self._rr
-        self._rec.log("state", rr.AnnotationContext([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
-                                                     for m in range(len(v))]))
+        self._log("state", rn.annotation_context([(m + 1, f"r{m}", tuple(int(x) for x in colours[m]))
+                                                  for m in range(len(v))]))
         key = ids.tobytes()
-        if self._images.get("state/fill") != key:
-            self._images["state/fill"] = key
-            self._rec.log("state/fill", rr.SegmentationImage(ids, opacity=1.0))
+        if self._t.images.get("state/fill") != key:
+            self._t.images["state/fill"] = key
+            self._log("state/fill", rn.segmentation_image(ids, 1.0))
         self._buffer("state/values", "dynamic", when, archetype="gaps.RegionsDrawn", low=np.asarray(blo, np.float64),
                      high=np.asarray(bhi, np.float64), value=np.asarray(v, np.float64))
         a = canvas.xy(blo)
@@ -639,15 +747,13 @@ class RrdWriter:
     def _axes_rows(self, root: str, when, canvas: Canvas, xlabel: str, ylabel: str, yticks=None, xticks=None) -> None:
         """Frame, grid, ticks and labels of a canvas, logged only when its ranges or labels changed."""
         key = (canvas.key(), xlabel, ylabel)
-        if self._canvas_keys.get(root) == key:
+        if self._t.canvas_keys.get(root) == key:
             return
-        self._canvas_keys[root] = key
+        self._t.canvas_keys[root] = key
         strips, colours, pos, text = canvas.axes(xlabel, ylabel, yticks, xticks)
         self._buffer(f"{root}/axes/lines", "strips", when, points=np.concatenate(strips).astype(np.float32),
                      lengths=np.array([len(s) for s in strips]), colors=np.array(colours, np.uint8))
         self._buffer(f"{root}/axes/labels", "points", when, positions=pos, labels=text)
-
-    # -- searches and splits ---------------------------------------------------------------------
 
     def _search(self, f: dict) -> None:
         when = self._times(f["iteration"], f["epoch"], f["search"])
@@ -713,21 +819,23 @@ class RrdWriter:
                         (math.pi / 2, "pi/2"), (3 * math.pi / 4, "3pi/4"), (math.pi, "pi")])
 
     def _split(self, f: dict) -> None:
+        self._split_at = f["iteration"]
         self.boxes = (f["low"], f["high"])
         self._log_partition(f, f["iteration"], f["new_epoch"])
-        self._rec.log("log", self._rr.TextLog(
+        self._log("log", rn.text_log(
             f"iteration {f['iteration']}: split region {f['region']} at s[{f['axis']}] <= {f['threshold']:.6g} -> "
-            f"{f['n_regions']} regions (new region {f['new_region']}, epoch {f['new_epoch']})", level="INFO"))
+            f"{f['n_regions']} regions (new region {f['new_region']}, epoch {f['new_epoch']})", "INFO"))
 
     def _log_partition(self, f: dict, iteration: int, epoch: int) -> None:
         """The exact partition (node arrays, float64) whenever it changes."""
         self._at(iteration, epoch)
-        self._rec.log("partition", _values(self._rr, "gaps.Partition",
-            n_regions=f["n_regions"], axis=f["tree_axis"], threshold=_nan_null(f["tree_threshold"]), left=f["tree_left"],
-            right=f["tree_right"], region=f["tree_region"], low=f["low"].ravel(), high=f["high"].ravel()))
+        self._log("partition", rn.values(
+            "gaps.Partition", n_regions=f["n_regions"], axis=f["tree_axis"], threshold=f["tree_threshold"],
+            left=f["tree_left"], right=f["tree_right"], region=f["tree_region"], low=f["low"].ravel(),
+            high=f["high"].ravel()))
 
     def _finished(self, f: dict) -> None:
-        self._flush()
+        self._flush(self._t, final=True)
         last = max(f["iterations"] - 1, 0)
         self._at(last, f["epoch"])
         reason = f["reason"]
@@ -735,69 +843,97 @@ class RrdWriter:
         stopped = f"; expansion stopped: {f['expansion_stopped']}" if f["expansion_stopped"] else ""
         message = f" ({f['message']})" if f["message"] else ""
         final_J = _num(f["final_J"])
-        self._rec.log("log", self._rr.TextLog(
+        self._log("log", rn.text_log(
             f"run finished ({reason}): {f['iterations']} iterations, {f['n_splits']} splits, final J {final_J:.6g}"
-            f"{stopped}{message}", level=level))
-        self._rec.log("run/finished", _values(self._rr, "gaps.RunFinished",
-            reason=reason, iterations=f["iterations"], n_splits=f["n_splits"], expansion_stopped=f["expansion_stopped"],
-            final_J=_nan_null(np.array([final_J])), final_params=f["final_params"], message=f["message"]))
+            f"{stopped}{message}", level))
+        self._log("run/finished", rn.values(
+            "gaps.RunFinished", reason=reason, iterations=f["iterations"], n_splits=f["n_splits"],
+            expansion_stopped=f["expansion_stopped"], final_J=np.array([final_J]), final_params=f["final_params"],
+            message=f["message"]))
 
     # -- sending ---------------------------------------------------------------------------------
 
-    def _flush(self) -> None:
-        if self._scalars:
-            rr = self._rr
-            its = np.array([r[0] for r in self._scalars], np.int64)
-            epochs = np.array([r[1] for r in self._scalars], np.int64)
-            values = np.array([r[2] for r in self._scalars], np.float64)
+    def _send_steps(self, t: _Target, entity: str, times: dict[str, np.ndarray], values: np.ndarray,
+                    final: bool) -> None:
+        """A step series' points (`STEP_SERIES`): which are kept depends only on the values, never on when
+        flushes happen (the file's rows are the same whatever `flush_seconds`), except for a live view,
+        which also gets the newest point of each flush."""
+        last = t.last_step.get(entity)  # ({timeline: time}, value, sent) of the previous flush's last point
+        if last is not None:
+            times = {k: np.concatenate([[last[0][k]], v]) for k, v in times.items()}
+            values = np.concatenate([[last[1]], values])
+        if not len(values):
+            return
+        keep = step_points(values, last is not None, final)
+        if last is not None and last[2]:
+            keep[0] = False  # sent already
+        t.last_step[entity] = ({k: int(v[-1]) for k, v in times.items()}, float(values[-1]), bool(keep[-1]))
+        if keep.any():
+            t.stream.send_columns(entity, {k: v[keep] for k, v in times.items()}, rn.scalars_column(values[keep]))
+
+    def _flush(self, t: _Target, final: bool = False) -> None:
+        if t.held_draw is not None:  # a live target: the newest state view, now
+            f, t.held_draw, active = t.held_draw, None, self._t
+            self._t = t
+            self._draw(f)
+            self._t = active
+        if t.scalars:
+            its = np.array([r[0] for r in t.scalars], np.int64)
+            epochs = np.array([r[1] for r in t.scalars], np.int64)
+            values = np.array([r[2] for r in t.scalars], np.float64)
             for j, entity in enumerate(SCALARS):
                 ok = np.isfinite(values[:, j])  # NaN (e.g. T before its window is full): no row
-                if ok.any():
-                    self._rec.send_columns(entity, indexes=[rr.TimeColumn(ITERATION, sequence=its[ok]),
-                                                            rr.TimeColumn(EPOCH, sequence=epochs[ok])],
-                                           columns=rr.Scalars.columns(scalars=values[ok, j]))
-            self._scalars = []
-        for entity, rows in self._rows.items():
-            self._send(entity, rows)
-        self._rows = {}
-        self._pending_iterations = 0
-        self._last_flush = time.monotonic()
+                if entity in STEP_SERIES:
+                    self._send_steps(t, entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, values[ok, j], final or t.live)
+                elif ok.any():
+                    t.stream.send_columns(entity, {ITERATION: its[ok], EPOCH: epochs[ok]}, rn.scalars_column(values[ok, j]))
+            t.scalars = []
+        if final or t.live:  # the last point of each step series, where a flush before held it back
+            for entity, (times, value, sent) in t.last_step.items():
+                if not sent:
+                    t.stream.send_columns(entity, {k: np.array([v]) for k, v in times.items()},
+                                          rn.scalars_column(np.array([value])))
+                    t.last_step[entity] = (times, value, True)
+        for entity, rows in t.rows.items():
+            self._send(t, entity, rows, final or t.live)
+        t.rows = {}
+        t.pending = 0
+        t.last_flush = time.monotonic()
 
-    def _send(self, entity: str, rows: Rows) -> None:
+    def _send(self, t: _Target, entity: str, rows: Rows, final: bool = False) -> None:
         if not rows.times:
             return
-        rr = self._rr
-        t = np.array(rows.times, np.int64)
-        index = [rr.TimeColumn(ITERATION, sequence=t[:, 0]), rr.TimeColumn(EPOCH, sequence=t[:, 1])]
-        if t.shape[1] == 3:
-            index.append(rr.TimeColumn(SEARCH, sequence=t[:, 2]))
+        times = np.array(rows.times, np.int64)
+        index = {ITERATION: times[:, 0], EPOCH: times[:, 1]}
+        if times.shape[1] == 3:
+            index[SEARCH] = times[:, 2]
         p = rows.parts
+        if rows.kind == "scalars" and entity in STEP_SERIES:
+            self._send_steps(t, entity, index, np.array(p["scalars"], np.float64), final)
+            rows.times, rows.parts = [], {}
+            return
         if rows.kind == "scalars":
-            columns = rr.Scalars.columns(scalars=np.array(p["scalars"], np.float64))
+            columns = rn.scalars_column(np.array(p["scalars"], np.float64))
         elif rows.kind == "strips":
-            n_strips = [len(x) for x in p["lengths"]]
-            columns = rr.LineStrips2D.columns(
-                strips=_strips_array(rr, np.concatenate(p["points"]).reshape(-1, 2), np.concatenate(p["lengths"])),
-                colors=np.concatenate(p["colors"]), radii=np.full(sum(n_strips), -1.0, np.float32)).partition(n_strips)
+            columns = rn.strips_column(np.concatenate(p["points"]).reshape(-1, 2), np.concatenate(p["lengths"]),
+                                       [len(x) for x in p["lengths"]], np.concatenate(p["colors"]), -1.0)
         elif rows.kind == "points":
             n = [len(x) for x in p["positions"]]
             total = sum(n)
-            kw = dict(colors=np.concatenate(p["colors"]) if "colors" in p else np.tile(np.array([FRAME], np.uint8), (total, 1)),
-                      radii=np.concatenate(p["radii"]) if "radii" in p else np.zeros(total, np.float32))
-            if "labels" in p:
-                kw["labels"] = _utf8([s for x in p["labels"] for s in x])
-            columns = rr.Points2D.columns(positions=np.concatenate(p["positions"]), **kw).partition(n)
+            columns = rn.points_column(
+                np.concatenate(p["positions"]).reshape(-1, 2), n,
+                np.concatenate(p["colors"]) if "colors" in p else np.tile(np.array([FRAME], np.uint8), (total, 1)),
+                np.concatenate(p["radii"]) if "radii" in p else np.zeros(total, np.float32),
+                [s for x in p["labels"] for s in x] if "labels" in p else None)
         elif rows.kind == "dynamic":
             names = [k for k in p if k != "archetype"]
             n = [len(x) for x in p[names[0]]]
-            comps = {k: _arrow_column(np.concatenate(p[k])) for k in names}
-            columns = rr.DynamicArchetype.columns(p["archetype"][0], components=comps).partition(n)
+            columns = rn.values_column(p["archetype"][0], n, **{k: np.concatenate(p[k]) for k in names})
         else:  # boxes
             n = [len(x) for x in p["centers"]]
-            columns = rr.Boxes2D.columns(centers=np.concatenate(p["centers"]), half_sizes=np.concatenate(p["half_sizes"]),
-                                         colors=np.concatenate(p["colors"]), labels=_utf8([s for x in p["labels"] for s in x]),
-                                         radii=np.full(sum(n), -1.0, np.float32)).partition(n)
-        self._rec.send_columns(entity, indexes=index, columns=columns)
+            columns = rn.boxes_column(np.concatenate(p["centers"]), np.concatenate(p["half_sizes"]), n,
+                                      np.concatenate(p["colors"]), [s for x in p["labels"] for s in x], -1.0)
+        t.stream.send_columns(entity, index, columns)
         rows.times, rows.parts = [], {}
 
 
@@ -805,77 +941,45 @@ def _num(x) -> float:
     return float(x)  # "nan", "inf" strings from the frame included
 
 
-def _values(rr, archetype: str, **components):
-    """Named values under a gaps archetype: their types never collide with another archetype's same-named values."""
-    return rr.DynamicArchetype(archetype, components=components)
-
-
-def _nan_null(x: np.ndarray):
-    """A float64 arrow array with NaN as null (`rerun rrd compare` counts NaN != NaN; null == null)."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    x = np.asarray(x, dtype=np.float64)
-    nan = np.isnan(x)
-    return pa.array(np.where(nan, 0.0, x), type=pa.float64(), mask=nan)  # 0 under the mask: buffers compare equal
-
-
-def _arrow_column(a: np.ndarray):
-    """float64 with NaN as null; (n, k) arrays as n fixed-size lists of k."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    flat = _nan_null(a.ravel()) if a.dtype.kind == "f" else pa.array(a.ravel())
-    return pa.FixedSizeListArray.from_arrays(flat, a.shape[1]) if a.ndim == 2 else flat
-
-
-def _utf8(texts: list[str]):
-    import pyarrow as pa  # noqa: PLC0415
-
-    return pa.array(texts, type=pa.utf8())
-
-
-def _strips_array(rr, points: np.ndarray, lengths: np.ndarray):
-    """LineStrip2D arrow array from concatenated points and per-strip lengths (no per-strip Python work)."""
-    import pyarrow as pa  # noqa: PLC0415
-
-    dt = rr.components.LineStrip2DBatch._ARROW_DATATYPE
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).ravel(), type=pa.float32())
-    inner = pa.FixedSizeListArray.from_arrays(flat, type=dt.value_type)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dt)
-
-
 # -- the writer process -------------------------------------------------------------------------
 
-class _PipeReader:
-    """A file-like reader over a pipe that a thread drains in 1 MB blocks from the start.
+BATCH_SECONDS = 0.05  # the writer lets frames gather this long after a small read: one wake-up per batch
 
-    One block per wake-up: a thread that woke per frame would wait for the interpreter lock
-    (5 ms each time) while the main thread imports the SDK, and the trainer would block on a full pipe.
-    """
+
+class _PipeFrames:
+    """The frames on a pipe, read in blocks of up to 1 MiB. After a read that found little, the
+    reader waits `BATCH_SECONDS` before the next: woken per frame (a thousand times a second on
+    lqr1d) the writer would spend more CPU on waking than on the frames (the 1 MiB pipe holds seconds)."""
 
     def __init__(self, fd: int) -> None:
-        self._blocks: queue.SimpleQueue = queue.SimpleQueue()
-        self._buffer = bytearray()
-        self._eof = False
+        self.fd = fd
+        self.buffer = bytearray()
 
-        def drain() -> None:
-            try:
-                while block := os.read(fd, 1 << 20):
-                    self._blocks.put(block)
-            finally:
-                self._blocks.put(b"")
-
-        threading.Thread(target=drain, daemon=True).start()
-
-    def read(self, n: int) -> bytes:
-        while len(self._buffer) < n and not self._eof:
-            block = self._blocks.get()
+    def __iter__(self):
+        offset, eof = 0, False
+        while True:
+            while True:  # every complete frame in the buffer
+                if len(self.buffer) - offset < _LENGTHS.size:
+                    break
+                n_header, n_payload = _LENGTHS.unpack_from(self.buffer, offset)
+                end = offset + _LENGTHS.size + n_header + n_payload
+                if len(self.buffer) < end:
+                    break
+                head = offset + _LENGTHS.size
+                yield _decode_frame(bytes(self.buffer[head:head + n_header]),
+                                    bytes(self.buffer[head + n_header:end]))
+                offset = end
+            del self.buffer[:offset]
+            offset = 0
+            if eof:
+                return  # (a frame cut short at the end is dropped)
+            block = os.read(self.fd, 1 << 20)
             if not block:
-                self._eof = True
-            self._buffer += block
-        out = bytes(self._buffer[:n])
-        del self._buffer[:n]
-        return out
+                eof = True
+                continue
+            self.buffer += block
+            if len(block) < 1 << 16:
+                time.sleep(BATCH_SECONDS)
 
 
 class _NoPandas:
@@ -887,13 +991,11 @@ class _NoPandas:
         return None
 
 
-def main() -> int:
-    """`python -m recorders.rerun_rrd`: frames on stdin -> the .rrd named by the first ("open") frame.
+def serve(fd: int) -> int:
+    """The writer process: frames from the pipe `fd` -> the .rrd named by the first ("open") frame.
 
-    A thread drains the pipe from the start (before the SDK is imported), so the training process
-    never blocks on it. Ctrl-C, SIGTERM and SIGHUP may go to the whole process group: the writer
-    ignores them and finishes when its input ends (the trainer closes it, or dies), so the file is
-    always written whole.
+    Ctrl-C, SIGTERM and SIGHUP may go to the whole process group: the writer ignores them and
+    finishes when its input ends (the trainer closes it, or dies), so the file is always written whole.
     """
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # sent to the whole group (a terminal, a batch scheduler) they
         if hasattr(signal, name):  # are the trainer's to handle; this writer finishes when its input ends
@@ -902,33 +1004,23 @@ def main() -> int:
         os.nice(10)
     except (AttributeError, OSError):
         pass
-    sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
-    stream = _PipeReader(sys.stdin.fileno())
-
-    frames: queue.SimpleQueue = queue.SimpleQueue()
-
-    def parse() -> None:  # frames are decoded as they come, ahead of the (slower) writer
-        try:
-            while (f := read_frame(stream)) is not None:
-                frames.put(f)
-        finally:
-            frames.put(None)
-
-    threading.Thread(target=parse, daemon=True).start()
-    first = frames.get()
+    if not any(isinstance(f, _NoPandas) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NoPandas())  # pyarrow would import pandas (~0.3 s) on its first numpy conversion
+    frames = iter(_PipeFrames(fd))
+    first = next(frames, None)
     if first is None or first[0] != "open":
-        print("rerun writer: no open frame on stdin", file=sys.stderr)
+        print("rerun writer: no open frame on its input", file=sys.stderr)
         return 2
     o = first[1]
     writer = RrdWriter(o.pop("path"), metadata=o.pop("metadata"), **o)
     try:
-        while (f := frames.get()) is not None:
+        for f in frames:
             writer.frame(*f)
     finally:
         writer.close()
     return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # the writer process where it cannot be forked (`rerun_recorder._spawn_writer`)
     os.environ.setdefault("CI", "1")  # no usage analytics from a writer process
-    sys.exit(main())
+    sys.exit(serve(sys.stdin.fileno()))

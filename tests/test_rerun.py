@@ -38,9 +38,10 @@ CLI_ENV = {**os.environ, "CI": "1"}
 def run(folder: Path, name: str, background: bool = True, **config):
     """A small run written to NAME.mcap and NAME.rrd through one Tee, as `gaps train` does (the .rrd by a child process)."""
     mcap, rrd = folder / f"{name}.mcap", folder / f"{name}.rrd"
-    result = train(Config(seed=0, **config), Tee(McapRecorder(mcap, command_line=COMMAND),
-                                                 RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None,
-                                                               background=background)))
+    record = McapRecorder(mcap, command_line=COMMAND)
+    result = train(Config(seed=0, **config), Tee(record, RerunRecorder(rrd, command_line=COMMAND, flush_seconds=None,
+                                                                       background=background,
+                                                                       record_identity=lambda: record.identity)))
     return result, mcap, rrd
 
 
@@ -135,6 +136,19 @@ def test_partition_at_the_last_iteration_is_the_final_policy(lqr1d):
     # y grows downwards: the canvas y is a decreasing affine map of the mean
     np.testing.assert_allclose(ys, ys[0] + (theta - theta[0]) * (ys.max() - ys.min()) / -(theta.max() - theta.min()),
                                atol=1e-5)
+
+
+def test_step_series_hold_their_changes_and_read_exactly_at_every_iteration(lqr1d):
+    """size/regions is drawn with a point where it changes, the one before it and the last: at any
+    iteration, the latest point at or before it is the recorded value."""
+    result, mcap, rrd = lqr1d
+    t = table(rrd, "/size/regions")
+    its = t.column("iteration").to_pylist()
+    values = [v[0] for v in column(t, "/size/regions", "Scalars:scalars")]
+    recorded = [e.n_regions_after for e in read_recording(mcap).iterations]
+    assert len(its) < len(recorded) and its[0] == 0 and its[-1] == len(recorded) - 1
+    at = np.searchsorted(its, np.arange(len(recorded)), side="right") - 1
+    assert [values[i] for i in at] == recorded
 
 
 def test_expansions_appear_at_the_recorded_iterations(lqr1d):
@@ -278,7 +292,9 @@ def test_gpomdp_linear_policy_and_the_exact_optimum(tmp_path):
     # J* of the best linear policy, exactly, on every iteration; the band is J +- 2 standard errors
     c = result.config
     j_star = best_linear_policy(make_env("lqr1d"), c.sigma, c.horizon, c.gamma)[1]
-    assert [v[0] for v in column(table(rrd, "/metrics/J_star"), "/metrics/J_star", "Scalars:scalars")] == [j_star] * 5
+    star = table(rrd, "/metrics/J_star")  # a constant: drawn from the first to the last iteration
+    assert [v[0] for v in column(star, "/metrics/J_star", "Scalars:scalars")] == [j_star] * 2
+    assert star.column("iteration").to_pylist() == [0, 4]
     se = [v[0] for v in column(table(rrd, "/metrics/J_stderr"), "/metrics/J_stderr", "Scalars:scalars")]
     upper = [v[0] for v in column(table(rrd, "/metrics/J_band/upper"), "/metrics/J_band/upper", "Scalars:scalars")]
     np.testing.assert_allclose(upper, result.J + 2 * np.array(se))
@@ -395,7 +411,7 @@ def test_a_failing_background_writer_does_not_stop_training(tmp_path, monkeypatc
         return module._Child(subprocess.Popen([sys.executable, "-c", "import sys; print('no rerun here', file=sys.stderr); sys.exit(3)"],
                                               stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
 
-    monkeypatch.setattr(module, "_spawn_writer", broken)
+    monkeypatch.setattr(module, "_start_writer", broken)
     recorder = RerunRecorder(tmp_path / "x.rrd", metadata={}, background=True)
     result = train(Config(env="lqr1d", algo="gaps", iterations=30, seed=0), recorder)
     recorder.close()
