@@ -163,6 +163,8 @@ def resolve_rrd(run: str | os.PathLike, scratch: str | os.PathLike | None = None
         raise ViewError(f"{run}: no such .rrd or .mcap file")
     if scratch is None:
         raise ViewError(f"{mcap} has no .rrd next to it (make one with `gaps replay to-rerun {mcap}`)")
+    if notes is not None and not any(c.is_file() for c in candidates):
+        notes.append(f"{mcap} has no .rrd beside it; showing a view built from the record")
     return to_rerun(mcap, Path(scratch) / (mcap.stem + ".rrd"), force=True, recording=recording)
 
 
@@ -264,6 +266,10 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
     the servers are idle once it has loaded.
     """
     stream = sys.stderr if stream is None else stream
+    if not web and not has_display():  # (before any view is rebuilt for a viewer that cannot open)
+        print("gaps view: error: no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer",
+              file=stream)
+        return 2
     with tempfile.TemporaryDirectory(prefix="gaps-view-") as scratch:
         try:
             notes: list[str] = []
@@ -271,8 +277,6 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
             for note in notes:
                 print(f"gaps view: {note}", file=stream, flush=True)
             if not web:
-                if not has_display():
-                    raise ViewError("no display (DISPLAY / WAYLAND_DISPLAY unset); use --web to serve the web viewer")
                 return subprocess.call([rerun_cli(), str(rrd)])
             wp = _port(web_port, DEFAULT_WEB_PORT, "web viewer")
             dp = _port(data_port, DEFAULT_DATA_PORT, "the .rrd file", "--data-port")

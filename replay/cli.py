@@ -709,7 +709,8 @@ def _update_view(mcap: Path) -> None:
 
 def _view(args: argparse.Namespace) -> int:
     if not args.follow:
-        return view(args.run, web=args.web, web_port=args.port, data_port=args.data_port)
+        with _StopOnSignal():  # SIGTERM/SIGHUP unwind like Ctrl-C: the servers stop, the scratch folder goes
+            return view(args.run, web=args.web, web_port=args.port, data_port=args.data_port)
     run = Path(args.run)
     mcap = run if run.suffix == ".mcap" else run.with_suffix(".mcap") if run.suffix == ".rrd" else \
         run.with_name(run.name + ".mcap")

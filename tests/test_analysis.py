@@ -401,3 +401,70 @@ def test_reproduce_takes_the_train_flags_for_a_smoke_run(tmp_path):
     assert sorted(r["name"] for r in runs) == ["lqr1d-gaps-seed0", "lqr1d-gpomdp-seed0"]
     assert {(r["config"]["iterations"], r["config"]["batch"], r["config"]["eval_episodes"]) for r in runs} == {(3, 10, 20)}
     assert "| paper J |" in (tmp_path / "t" / "report.md").read_text()
+
+
+def test_view_without_a_display_says_so_before_rebuilding_anything(tmp_path, monkeypatch, capsys):
+    import recorders.rerun_view as rerun_view
+
+    record = tmp_path / "run.mcap"
+    record.write_bytes(SAMPLE.read_bytes())  # (no .rrd beside it: a view would have to be built)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+    def no_rebuild(*args, **kwargs):
+        raise AssertionError("the view was rebuilt for a viewer that cannot open")
+
+    monkeypatch.setattr(rerun_view, "to_rerun", no_rebuild)
+    assert rerun_view.view(record) == 2
+    err = capsys.readouterr().err
+    assert "no display" in err and "--web" in err and err.count("\n") == 1
+
+
+def test_a_view_built_because_no_rrd_is_beside_the_record_says_so(tmp_path):
+    from recorders.rerun_view import resolve_rrd
+
+    record = tmp_path / "run.mcap"
+    record.write_bytes(SAMPLE.read_bytes())
+    notes: list[str] = []
+    (tmp_path / "scratch-dir").mkdir()
+    built = resolve_rrd(record, tmp_path / "scratch-dir", notes)
+    assert built.is_file() and built.parent == tmp_path / "scratch-dir"
+    assert notes == [f"{record} has no .rrd beside it; showing a view built from the record"]
+
+
+def test_view_stopped_by_sigterm_leaves_no_scratch_folder(tmp_path):
+    """gaps view --web of a record without .rrd builds the view into /tmp/gaps-view-*; SIGTERM
+    (a closed session, a scheduler) stops the servers and removes the folder, as Ctrl-C does."""
+    import signal
+    import time
+
+    from recorders.rerun_view import _free_port
+
+    record = tmp_path / "run.mcap"
+    record.write_bytes(SAMPLE.read_bytes())
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    process = subprocess.Popen([sys.executable, "-m", "replay.cli", "view", str(record), "--web",
+                                "--port", str(_free_port(0)), "--data-port", str(_free_port(0))],
+                               stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True,
+                               env={**os.environ, "PYTHONPATH": str(REPO), "TMPDIR": str(scratch)})
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = process.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "serving" in line:
+                break
+        assert any("serving" in x for x in lines), lines
+        assert [p.name[:10] for p in scratch.iterdir()] == ["gaps-view-"]
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 130
+        assert list(scratch.iterdir()) == []
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+        process.stderr.close()
