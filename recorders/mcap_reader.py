@@ -586,9 +586,12 @@ class RecordFollower:
     worker), read as they become complete in the file: `poll()` returns the events added since the
     last call, an iteration's `IterationDone` only once all its messages are in the file (it is one
     chunk, CRC-checked). The file may be replaced by a longer one with the same start (a resume
-    renames its continued record over it): it is then reopened and read on from where it was.
+    renames its continued record over it): it is then reopened and read on from where it was. A
+    file replaced by another record (another identity: `gaps train --force` of a new run there) is
+    read from its start, as a new record: its RunStarted comes again (and `records` counts it).
 
     `finished`: the record's footer was read (its writer closed it). `metadata`: its metadata records.
+    `identity`: the record's (`schema.record_identity`), once its start is read.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
@@ -596,6 +599,8 @@ class RecordFollower:
         self.metadata: dict[str, dict[str, str]] = {}
         self.finished = False
         self.replaced = 0  # how often the file at `path` was replaced by another (a resume)
+        self.records = 1  # how many records were followed: a replacement by another record is one more
+        self.identity = ""
         self.iterations = 0  # complete iterations returned so far
         self._emitted_start = False
         self._stream = None
@@ -726,7 +731,14 @@ class RecordFollower:
                     self._started = _dispatch(self._rec, topic, _decode(topic, record.data), self._parts, self._started)
 
     def _new_events(self, events: list[Event]) -> list[Event]:
-        """Drop what was returned before the file was replaced (a continued record repeats its prefix)."""
+        """Drop what was returned before the file was replaced (a continued record repeats its prefix),
+        unless it was replaced by another record: that one is new, from its start."""
+        identity = self._rec.identity
+        if identity and identity != self.identity:
+            if self.identity:  # (not the continued record of the one followed so far)
+                self.records += 1
+                self.iterations, self._emitted_start = 0, False
+            self.identity = identity
         out = []
         for e in events:
             if isinstance(e, RunStarted):

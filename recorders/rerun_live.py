@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import uuid
 from pathlib import Path
 from urllib.parse import quote
 
@@ -134,7 +135,7 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
     writer = frames = None
     t0 = last_progress = last_growth = time.monotonic()
     said_waiting = said_end = False
-    replaced = 0
+    replaced, records = 0, 1
     try:
         while stop_after is None or time.monotonic() - t0 < stop_after:
             if not follower.exists and not said_waiting:
@@ -145,7 +146,15 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
             except RecordingError as e:
                 say(f"error: {e}; the view keeps what it had (Ctrl-C stops)")
                 return _hold(viewer, stop_after, t0, 2)
-            if follower.replaced != replaced:
+            if follower.records != records:  # another run at that path: a new recording, from its start
+                records, replaced = follower.records, follower.replaced
+                say(f"{path} was replaced by another record (not a continuation of the one followed); following "
+                    "it from its start as a new recording")
+                if writer is not None:
+                    writer.close()
+                writer = frames = None
+                said_end = False
+            elif follower.replaced != replaced:
                 replaced = follower.replaced
                 say(f"{path} was replaced by a continued record (a resume); following it from iteration "
                     f"{follower.iterations}")
@@ -153,7 +162,9 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
             for e in events:
                 if isinstance(e, RunStarted) and writer is None:
                     metadata = follower.metadata or live_metadata([])
-                    writer = RrdWriter(None, metadata=metadata, live=viewer.url)
+                    # (a recording of its own per record: two runs of one command would otherwise get one id)
+                    writer = RrdWriter(None, metadata=metadata, live=viewer.url,
+                                       recording_id=recording_id_of(follower.identity))
                     frames = ViewFrames(writer.frame)
                     c = e.config
                     say(f"following {path}: {c.algo} on {c.env}, seed {c.seed}, {c.iterations} iterations")
@@ -187,6 +198,11 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
         follower.close()
         if writer is not None:
             writer.close()
+
+
+def recording_id_of(identity: str) -> str | None:
+    """The live recording's id for the record `identity` (None: the writer's own, from the config)."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, "gaps-record:" + identity)) if identity else None
 
 
 def _hold(viewer: LiveViewer, stop_after: float | None, t0: float, code: int) -> int:

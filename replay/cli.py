@@ -764,7 +764,7 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"  failed: {r.spec.path.name}: {r.error}", file=sys.stderr)
     code = 130 if result.interrupted else (1 if result.failed else 0)
     if viewer is not None:
-        code = _serve_until_interrupted(viewer, code, "gaps sweep")
+        code = _serve_until_interrupted(viewer, code, "gaps sweep", stopped_by=result.signal)
     return code
 
 
@@ -947,12 +947,17 @@ def _train(args: argparse.Namespace) -> int:
         code = _run_training("gaps train", config, sinks, printer, path, rrd_path)
     finally:
         if viewer is not None and viewer.web:
-            code = _serve_until_interrupted(viewer, code)
+            code = _serve_until_interrupted(viewer, code, stopped_by=code - 128 if code > 128 else None)
     return code
 
 
-def _serve_until_interrupted(viewer, code: int, command: str = "gaps train") -> int:
-    """After the run: the web viewer keeps the live view until Ctrl-C."""
+def _serve_until_interrupted(viewer, code: int, command: str = "gaps train", stopped_by: int | None = None) -> int:
+    """After the run: the web viewer keeps the live view until Ctrl-C. Not after a SIGTERM or
+    SIGHUP stopped the run: whoever sent it (a scheduler, `timeout`, a closed terminal) wants the
+    process gone, servers and all, not waiting for a Ctrl-C nobody will type."""
+    if stopped_by is not None and stopped_by != signal.SIGINT:
+        viewer.stop()
+        return code
     try:
         with _StopOnSignal():
             print(f"{command}: the live view stays on {viewer.page} (Ctrl-C stops)", file=sys.stderr, flush=True)

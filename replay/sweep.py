@@ -848,6 +848,7 @@ class SweepResult:
     runs: list[RunStatus]
     interrupted: bool
     wall_s: float
+    signal: int | None = None  # the first signal that stopped the sweep (SIGINT, SIGTERM, SIGHUP), if one did
 
     @property
     def failed(self) -> list[RunStatus]:
@@ -933,8 +934,9 @@ def _run_all(runs, todo, out, workers, executor, ray_address, options, force, co
     progress = Progress(len(runs), len(runs) - len(todo), workers, stream, quiet)
     t0 = time.monotonic()
     interrupted, disk = False, None
+    stops = _interrupts_stop()
     if todo:
-        with _interrupts_stop():
+        with stops:
             pool = LocalExecutor(workers) if executor == "local" else RayExecutor(workers, ray_address, out)
             try:
                 interrupted, disk = _dispatch(pool, todo, runs, options, command_line, force, sweep_file, progress)
@@ -952,7 +954,7 @@ def _run_all(runs, todo, out, workers, executor, ray_address, options, force, co
         pending = sum(r.status == "pending" for r in runs)
         raise SweepWriteError(f"{disk}; the sweep stopped ({pending} runs not started); {sweep_file.path} says "
                               "where every run stands: make room and run the same sweep again to continue")
-    return SweepResult(runs, bool(interrupted), time.monotonic() - t0)
+    return SweepResult(runs, bool(interrupted), time.monotonic() - t0, stops.signum)
 
 
 def _size(n: float) -> str:
@@ -1056,6 +1058,7 @@ class _interrupts_stop:
     started it with SIGINT ignored, as for background jobs): the sweep stops cleanly."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    signum: int | None = None  # the first one received
 
     def __enter__(self):
         # (signals reach only the main thread; a sweep run from another thread leaves them alone)
@@ -1066,8 +1069,9 @@ class _interrupts_stop:
         for s, handler in self.previous.items():
             signal.signal(s, handler)
 
-    @staticmethod
-    def _raise(signum, frame):
+    def _raise(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
         raise KeyboardInterrupt
 
 

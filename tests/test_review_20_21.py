@@ -1,0 +1,178 @@
+"""Review of issues 20 and 21 (live views, working with runs): what an outside tester found, one
+test per finding (each failed before its fix)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("CI", "1")
+
+import pytest
+from conftest import record_run
+
+from gaps import Config
+from gaps.events import IterationDone, RunStarted
+from recorders.mcap_reader import RecordFollower, RecordingError
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / "recordings" / "sample-lqr1d-gaps.mcap"
+GAPS = [sys.executable, "-m", "replay.cli"]
+ENV = {**os.environ, "CI": "1", "PYTHONPATH": str(REPO)}
+
+
+def gaps(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*GAPS, *args], capture_output=True, text=True, timeout=300, cwd=cwd, env=ENV)
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory) -> tuple[Path, Path]:
+    """Two finished lqr1d records of different runs: seed 1 with 5 iterations, seed 2 with 8."""
+    root = tmp_path_factory.mktemp("two")
+    a, b = root / "a.mcap", root / "b.mcap"
+    record_run(Config(env="lqr1d", algo="gaps", iterations=5, seed=1, batch=20, eval_episodes=50), a)
+    record_run(Config(env="lqr1d", algo="gaps", iterations=8, seed=2, batch=20, eval_episodes=50), b)
+    return a, b
+
+
+# -- gaps view --follow: a record replaced by another run is not its continuation ------------------
+
+def test_the_follower_reads_a_record_replaced_by_another_run_from_its_start(two_runs, tmp_path):
+    """Following a.mcap (seed 1, 5 iterations) and then `gaps train --force` writing another run
+    (seed 2, 8 iterations) there: the follower spliced the new run's iterations 5-7 onto the old
+    run's 0-4, as if it were a resume of it (and follow() said "a continued record (a resume)")."""
+    a, b = two_runs
+    path = tmp_path / "f.mcap"
+    shutil.copy(a, path)
+    follower = RecordFollower(path)
+    first = follower.poll()
+    assert [e.iteration for e in first if isinstance(e, IterationDone)] == list(range(5))
+    new = tmp_path / ".f.new"
+    shutil.copy(b, new)
+    os.replace(new, path)  # as OutputFile.publish() of gaps train --force
+    seen = follower.poll()
+    assert follower.records == 2
+    assert isinstance(seen[0], RunStarted) and seen[0].config.seed == 2
+    assert [e.iteration for e in seen if isinstance(e, IterationDone)] == list(range(8))
+    # a continued record (a resume: the same identity) is still read on, nothing twice
+    follower = RecordFollower(path)
+    assert len([e for e in follower.poll() if isinstance(e, IterationDone)]) == 8
+    shutil.copy(b, new)
+    os.replace(new, path)
+    again = follower.poll()
+    assert follower.records == 1 and follower.replaced == 1
+    assert not [e for e in again if isinstance(e, (IterationDone, RunStarted))]
+
+
+class _FakeViewer:
+    url = "rerun+http://127.0.0.1:9/proxy"  # (nothing listens: the stream goes nowhere, which changes nothing)
+    web = False
+
+    def running(self) -> bool:
+        return True
+
+
+def test_follow_says_the_record_was_replaced_by_another_run_and_starts_a_new_recording(two_runs, tmp_path,
+                                                                                          monkeypatch):
+    from recorders import rerun_live
+
+    a, b = two_runs
+    path = tmp_path / "f.mcap"
+    shutil.copy(a, path)
+    opened = []
+
+    class Writer:  # what follow() makes of the events, without a viewer
+        def __init__(self, path, *, metadata, live, recording_id=None) -> None:
+            self.iterations, self.recording_id = [], recording_id
+            opened.append(self)
+
+        def frame(self, kind, f) -> None:
+            if kind == "iteration":
+                self.iterations.append(f["iteration"])
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(rerun_live, "RrdWriter", Writer)
+    replaced = {"done": False}
+    real_poll = RecordFollower.poll
+
+    def poll(self):
+        events = real_poll(self)
+        if self.finished and not replaced["done"]:
+            replaced["done"] = True
+            new = tmp_path / ".f.new"
+            shutil.copy(b, new)
+            os.replace(new, path)
+        return events
+
+    monkeypatch.setattr(RecordFollower, "poll", poll)
+    log = io.StringIO()
+    rerun_live.follow(path, _FakeViewer(), stream=log, poll_seconds=0.01, stop_after=3)
+    text = log.getvalue()
+    assert "replaced by another record" in text and "a continued record" not in text, text
+    assert len(opened) == 2 and opened[0].recording_id != opened[1].recording_id
+    assert sorted(set(opened[1].iterations)) == list(range(8)), opened[1].iterations
+
+
+# -- --live-web: a SIGTERM ends the process, servers and all ---------------------------------------
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc to see the servers")
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_sigterm_stops_a_live_web_run_and_its_servers(tmp_path, command):
+    """SIGTERM (a scheduler, `timeout`, kill) to `gaps train --live-web` stopped the training but the
+    process stayed, serving "until Ctrl-C", with its rerun server: it needed a second signal."""
+    from conftest import wait_for_iterations
+
+    if command == "train":
+        args, record = ["train", "--env", "lqr1d", "--iterations", "1000000", "--out", str(tmp_path / "x")], \
+            tmp_path / "x.mcap"
+    else:
+        args, record = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", "0-0", "--iterations", "1000000",
+                        "--workers", "1", "--out", str(tmp_path / "s")], tmp_path / "s" / "lqr1d-gaps-seed0.mcap"
+    proc = subprocess.Popen([*GAPS, *args, "--quiet", "--no-rerun", "--live-web"], cwd=REPO, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_iterations(record, 5, timeout=120)
+        servers = [p for p in _children(proc.pid) if "rerun" in (Path("/proc") / str(p) / "cmdline").read_bytes()
+                   .decode(errors="replace")]
+        assert servers, "no rerun server started"
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=45)  # (it used to wait for a Ctrl-C)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == (128 + signal.SIGTERM if command == "train" else 130)
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in servers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in servers)
