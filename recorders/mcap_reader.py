@@ -681,6 +681,9 @@ class RecordFollower:
         if self._stream is None or self.finished:
             return []
         stream, size = self._stream, os.fstat(self._stream.fileno()).st_size
+        if size < self._offset:  # (a writer of this project only appends, and replaces by rename)
+            raise RecordingError(f"{self.path}: the file was truncated to {size} bytes, below the {self._offset} "
+                                 f"already read; it is not a record being written")
         before = len(self._rec.events)
         try:
             while True:

@@ -55,13 +55,21 @@ def policy_json(run, iteration: int) -> dict:
     }
 
 
+def _batch_J_or_none(run) -> float | None:
+    """The batch J (last 10), or None when a chunk it is read from is damaged (info names the damage)."""
+    try:
+        return _finite_or_none(run.batch_J(10))
+    except RecordingError:
+        return None
+
+
 def info_dict(run) -> dict:
     c = run.config
     ev = run.evaluation
     return {
         "path": str(run.path), "env": c.env, "algo": c.algo, "seed": c.seed, "iterations": run.n_iterations,
         "iterations_configured": c.iterations, "epochs": len(run.epochs), "expansions_at": run.expansions,
-        "batch_J_last10": _finite_or_none(run.batch_J(10)),
+        "batch_J_last10": _batch_J_or_none(run),
         "evaluation": None if ev is None else {"mean": ev.J, "ci_low": ev.ci95_low, "ci_high": ev.ci95_high,
                                               "episodes": ev.episodes, "stderr": ev.J_stderr,
                                               "after_iterations": ev.iterations},

@@ -125,7 +125,9 @@ def scalars(inputs: str | os.PathLike | Iterable[str | os.PathLike], config: Ite
         frames.append(run.scalars())
         configs.append(c)
     if not frames:
-        raise NoRecords(f"no record (*.mcap) in {', '.join(str(p) for p in as_inputs(inputs))}")
+        given = as_inputs(inputs)
+        raise NoRecords(f"no record (*.mcap) in {', '.join(str(p) for p in given)}" if given else
+                        "no records given: pass record files (.mcap) and folders of records")
     for frame, c, label in zip(frames, configs, settings_labels(configs)):
         frame.insert(4, "settings", label)
         for i, name in enumerate(asked):

@@ -176,3 +176,53 @@ def test_sigterm_stops_a_live_web_run_and_its_servers(tmp_path, command):
     while any(_alive(p) for p in servers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_alive(p) for p in servers)
+
+
+# -- gaps replay info: damage in the last iterations is named, not a failure -----------------------
+
+def test_info_names_damage_in_the_last_iterations_chunks_and_shows_the_rest(two_runs, tmp_path):
+    """A bit flipped in one of the last 10 iterations' chunks of a finished record: `replay info` said
+    only "error: ... damaged: CRC check failed" (exit 2) since it reads the batch J (last 10) from
+    those chunks; before, and as its --help says, it showed the run and "file: DAMAGED" (exit 1)."""
+    from mcap.reader import make_reader
+
+    _, b = two_runs
+    with open(b, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(b.read_bytes())
+    data[chunks[3].chunk_start_offset + 200] ^= 1 << 6  # iteration 2: one of the last 10
+    path = tmp_path / "d.mcap"
+    path.write_bytes(bytes(data))
+    info = gaps("replay", "info", str(path))
+    assert info.returncode == 1, info.stderr
+    assert "file: DAMAGED: CRC check failed in the chunk at offset" in info.stdout
+    assert "gaps on lqr1d, seed 2" in info.stdout and "batch J (last 8): n/a" in info.stdout
+    as_json = gaps("replay", "info", str(path), "--json")
+    d = json.loads(as_json.stdout)
+    assert as_json.returncode == 1 and d["batch_J_last10"] is None and "CRC check failed" in d["damage"]
+
+
+def test_the_follower_says_when_the_file_is_truncated_under_it(tmp_path):
+    """A record truncated in place while followed (not a gaps writer: `> RUN.mcap`, a tool that
+    rewrites it): the follower waited silently forever, and follow() later said "its writer ended"."""
+    data = SAMPLE.read_bytes()
+    path = tmp_path / "t.mcap"
+    path.write_bytes(data[:len(data) // 2])
+    follower = RecordFollower(path)
+    assert any(isinstance(e, IterationDone) for e in follower.poll())
+    with open(path, "r+b") as f:
+        f.truncate(1000)
+    with pytest.raises(RecordingError, match="truncated to 1000 bytes"):
+        follower.poll()
+
+
+# -- replay.scalars ---------------------------------------------------------------------------------
+
+def test_scalars_of_an_empty_list_says_that_nothing_was_given():
+    """`replay.scalars([])` (e.g. a glob that matched nothing) raised "no record (*.mcap) in " -- a
+    sentence that ends where the inputs should be."""
+    import replay
+    from replay.many import NoRecords
+
+    with pytest.raises(NoRecords, match="no records given"):
+        replay.scalars([])
