@@ -281,6 +281,11 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
         where = f"under {inputs[0]}" if len(inputs) == 1 and inputs[0].is_dir() else "in " + ", ".join(map(str, inputs))
         raise ReportError(f"no readable GAPS record (*.mcap) {where}{why}")
     folder = Path(out) if out is not None else default_out(inputs)
+    if out is None and folder != inputs[0] and (folder.is_symlink() or folder.exists() and not folder.is_dir()):
+        # (a name the report made up: a link there is never followed, a file there never replaced)
+        what = f"a symbolic link (to {os.readlink(folder)})" if folder.is_symlink() else "not a folder"
+        raise ReportError(f"{folder}, the report's default folder for these records, is {what}; choose where the "
+                          "report goes with --out DIR")
     if folder.exists() and not folder.is_dir():
         raise ReportError(f"--out {folder} is not a folder")
     rows = summarize(runs, paper)

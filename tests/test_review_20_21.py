@@ -226,3 +226,26 @@ def test_scalars_of_an_empty_list_says_that_nothing_was_given():
 
     with pytest.raises(NoRecords, match="no records given"):
         replay.scalars([])
+
+
+# -- gaps report: the default folder of chosen records ---------------------------------------------
+
+def test_the_default_report_folder_is_never_a_link_followed_nor_called_out(two_runs, tmp_path):
+    """`gaps report a.mcap` writes into report-a/ beside it. A symbolic link there (to a folder
+    the user has) was followed and the report written into its target, never asked for; a file
+    there was refused as "--out report-a is not a folder" when no --out was given."""
+    a, _ = two_runs
+    shutil.copy(a, tmp_path / "a.mcap")
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (tmp_path / "report-a").symlink_to(theirs)
+    linked = gaps("report", "a.mcap", cwd=tmp_path)
+    assert linked.returncode == 2 and "symbolic link" in linked.stderr and "--out DIR" in linked.stderr, linked.stderr
+    assert list(theirs.iterdir()) == []  # nothing written through the link
+    (tmp_path / "report-a").unlink()
+    (tmp_path / "report-a").write_text("mine")
+    filed = gaps("report", "a.mcap", cwd=tmp_path)
+    assert filed.returncode == 2 and "--out report-a" not in filed.stderr and "default folder" in filed.stderr
+    assert (tmp_path / "report-a").read_text() == "mine"
+    chosen = gaps("report", "a.mcap", "--out", "theirs", cwd=tmp_path)  # asked for: written there
+    assert chosen.returncode == 0 and (theirs / "report.md").is_file(), chosen.stderr
