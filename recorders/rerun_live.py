@@ -31,7 +31,8 @@ from gaps.events import IterationDone, RunFinished, RunStarted
 from .mcap_reader import RecordFollower, RecordingError
 from .rerun_recorder import ViewFrames, live_metadata
 from .rerun_rrd import RrdWriter
-from .rerun_view import DEFAULT_WEB_PORT, ViewError, _die_with_parent, _port, has_display, rerun_cli
+from .rerun_view import (DEFAULT_WEB_PORT, ViewError, _die_with_parent, _port, has_display, rerun_cli,
+                          start_process)
 
 DEFAULT_GRPC_PORT = 9876  # Rerun's own default
 READY_TIMEOUT = 60.0  # seconds the viewer may take to accept connections
@@ -75,8 +76,8 @@ class LiveViewer:
         if web:
             command = [rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(self.web_port),
                        "--port", str(self.grpc_port), "--server-memory-limit", SERVER_MEMORY]
-            self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=self._log,
-                                            preexec_fn=_background_server if sys.platform.startswith("linux") else None)
+            self.process = start_process(command, stdout=subprocess.DEVNULL, stderr=self._log,
+                                         preexec_fn=_background_server if sys.platform.startswith("linux") else None)
         else:
             command = [rerun_cli(), "--bind", "127.0.0.1", "--port", str(self.grpc_port), "--expect-data-soon",
                        "--hide-welcome-screen"]

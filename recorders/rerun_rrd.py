@@ -844,7 +844,8 @@ class RrdWriter:
         message = f" ({f['message']})" if f["message"] else ""
         final_J = _num(f["final_J"])
         self._log("log", rn.text_log(
-            f"run finished ({reason}): {f['iterations']} iterations, {f['n_splits']} splits, final J {final_J:.6g}"
+            f"run finished ({reason}): {f['iterations']} iterations, {f['n_splits']} splits, batch J (last iteration) "
+            f"{final_J:.6g}"
             f"{stopped}{message}", level))
         self._log("run/finished", rn.values(
             "gaps.RunFinished", reason=reason, iterations=f["iterations"], n_splits=f["n_splits"],

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import http.server
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -208,6 +209,51 @@ def _die_with_parent() -> None:
         pass
 
 
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+
+
+def start_process(command: list[str], **popen_options) -> subprocess.Popen:
+    """subprocess.Popen(command, ...), with a stop signal (SIGINT, SIGTERM, SIGHUP) that comes while it
+    forks taken once it has: with a preexec_fn, Popen runs the fork's Python hooks, and a signal handler
+    that runs inside one of them raises a KeyboardInterrupt that Python drops ("Exception ignored in
+    _releaseLock"); gaps then waited on for a viewer that never exits. Taken after, the child is
+    stopped first, then the signal acts as it would have (KeyboardInterrupt, or the default action)."""
+    caught: list[int] = []
+    main = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum)) for sig in STOP_SIGNALS} \
+        if main else {}
+    try:
+        process = subprocess.Popen(command, **popen_options)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if not caught:
+        return process
+    signum, handler = caught[0], previous[caught[0]]
+    try:
+        if callable(handler):
+            handler(signum, None)  # (gaps' handlers raise KeyboardInterrupt)
+        elif handler == signal.SIG_DFL:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            _stop(process)
+            os.kill(os.getpid(), signum)  # the default action: this process ends
+    except BaseException:
+        _stop(process)
+        raise
+    return process
+
+
+def _stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 class _RrdHandler(http.server.BaseHTTPRequestHandler):
     """Serves one file, read from disk on each request; any other path is 404. Quiet."""
 
@@ -292,8 +338,8 @@ def view(run: str | os.PathLike, *, web: bool = False, web_port: int | None = No
         print(f"gaps view: serving {rrd} on 127.0.0.1; open {web_url(wp, data)}  (Ctrl-C stops)", file=stream, flush=True)
         preexec = _die_with_parent if sys.platform.startswith("linux") else None
         try:
-            process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                       preexec_fn=preexec)
+            process = start_process(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=preexec)
             try:
                 _, err = process.communicate()
             except KeyboardInterrupt:

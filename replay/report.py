@@ -29,12 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
+from gaps.config import Config, ConfigError
 from gaps.envs import make_env
 from gaps.lqr_exact import NotComputable, best_linear_policy
 from recorders.mcap_reader import RecordingError
 from recorders.output import OutputFile
 
-from .many import NOT_SETTINGS, NoRecords, as_inputs, display_name, display_root, find_records, settings_labels
+from .many import (NOT_SETTINGS, NoRecords, as_inputs, display_name, display_root, find_records, settings_labels,
+                   shown_value)
 from .run import open_run
 
 LAST = 10  # the batch-mean J of the last LAST iterations
@@ -256,12 +258,26 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
         }
         if paper and (env, algo) in PAPER_TABLE1:
             d, pj, (pl, ph) = PAPER_TABLE1[(env, algo)]
-            row.update(paper_J=pj, paper_J_ci_low=pl, paper_J_ci_high=ph, paper_d=d)
+            row.update(paper_J=pj, paper_J_ci_low=pl, paper_J_ci_high=ph, paper_d=d,
+                       not_table1_settings=preset_differences(every))
         row["seed_list"] = sorted(r.seed for r in group)
         row["records"] = sorted(r.path for r in group)
         row["cut_records"] = sorted(r.path for r in cut)
         rows.append(row)
     return rows
+
+
+def preset_differences(runs: list[RunRecord]) -> str:
+    """The settings of `runs` (one row) that are not those `gaps reproduce table1` runs with (the
+    environment's preset), as `iterations=2 (preset 1000), ...`; "" when they are those."""
+    c = runs[0].config
+    try:
+        preset = asdict(Config(env=c["env"], algo=c["algo"]).resolved())
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return ""
+    values = {k: [r.config.get(k) for r in runs] for k in preset if k not in ("seed", "threads")}
+    return ", ".join(f"{k}={'/'.join(sorted({shown_value(v) for v in got}))} (preset {shown_value(preset[k])})"
+                     for k, got in sorted(values.items()) if any(v != preset[k] for v in got))
 
 
 def report(inputs, paper: bool = False, command_line: str = "", out: str | os.PathLike | None = None) -> Report:
@@ -458,6 +474,11 @@ def markdown(r: Report, command_line: str) -> str:
     for path in r.incomplete:
         what = "left out of its row's numbers, listed under Runs" if path in cut else "reported with what it has"
         notes.append(f"- **Incomplete run** (cut short or not finished; {what}): `{shown(path)}`")
+    for row in r.rows:
+        if row.get("not_table1_settings"):
+            settings = f" ({row['settings']})" if row["settings"] else ""
+            notes.append(f"- **Not Table 1's settings**, so its paper columns are beside other runs than the paper's: "
+                         f"{row['env']} {row['algo']}{settings}: {shown(row['not_table1_settings'])}")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
     for path in missing_eval:
         notes.append(f"- No recorded evaluation (the evaluated J is missing from the table for it): `{shown(path)}`")

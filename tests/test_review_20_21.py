@@ -249,3 +249,95 @@ def test_the_default_report_folder_is_never_a_link_followed_nor_called_out(two_r
     assert (tmp_path / "report-a").read_text() == "mine"
     chosen = gaps("report", "a.mcap", "--out", "theirs", cwd=tmp_path)  # asked for: written there
     assert chosen.returncode == 0 and (theirs / "report.md").is_file(), chosen.stderr
+
+
+# -- gaps reproduce with train flags: the report says it is not Table 1 ----------------------------
+
+def test_a_smoke_reproduce_report_says_its_rows_are_not_table_1s_settings(tmp_path):
+    """`gaps reproduce table1 --iterations 2 --eval-episodes 100` (the quick smoke run issue 21 asked
+    for) wrote a report.md with the paper's J beside each 2-iteration row and nothing in it saying
+    the settings were not the paper's (only a line on stderr, gone with the terminal)."""
+    done = gaps("reproduce", "table1", "--envs", "lqr1d", "--seeds", "0-0", "--iterations", "2", "--eval-episodes",
+                "100", "--no-rerun", "--quiet", "--out", str(tmp_path / "t1"))
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "t1" / "report.md").read_text()
+    assert "paper J" in text
+    assert "Not Table 1's settings" in text and "lqr1d gaps: eval_episodes=100 (preset 10000), iterations=2 (preset " \
+        in text, text
+    rows = json.loads((tmp_path / "t1" / "report.json").read_text())["rows"]
+    assert all("iterations=2" in row["not_table1_settings"] for row in rows)
+
+
+def test_runs_with_the_presets_are_table_1s_settings():
+    import dataclasses
+
+    from replay.report import preset_differences
+
+    class Run:  # (what preset_differences reads of a RunRecord)
+        def __init__(self, **settings) -> None:
+            self.config = dataclasses.asdict(Config(**settings).resolved())
+
+    assert preset_differences([Run(env="lqr1d", algo="gaps", seed=3), Run(env="lqr1d", algo="gaps", seed=4,
+                                                                              threads=2)]) == ""
+    assert preset_differences([Run(env="lqr2d", algo="gpomdp", seed=0, sigma=0.5)]).startswith("sigma=0.5 (preset ")
+
+
+# -- a stop signal while a viewer process is being started ----------------------------------------
+
+_SIGNAL_WHILE_FORKING = r"""
+import os, signal, subprocess, sys
+from recorders.rerun_view import start_process
+
+armed = True
+def deliver():  # the signal comes while Popen forks (its Python hooks run: a preexec_fn is given)
+    if armed:
+        os.kill(os.getpid(), signal.SIGTERM)
+os.register_at_fork(after_in_parent=deliver)
+
+def stop(signum, frame):  # as gaps view's SIGTERM handler (_StopOnSignal)
+    raise KeyboardInterrupt
+signal.signal(signal.SIGTERM, stop)
+start = subprocess.Popen if sys.argv[1] == "popen" else start_process
+try:
+    child = start(["sleep", "30"], preexec_fn=lambda: None)
+    armed = False
+    print("not interrupted", child.poll())
+    child.kill()
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "register_at_fork"), reason="needs os.register_at_fork")
+def test_a_signal_while_the_viewer_process_forks_is_not_lost(tmp_path):
+    """`gaps view RUN.mcap --web`, SIGTERM right after "serving ..." (tests/test_analysis.py's
+    test_view_stopped_by_sigterm_leaves_no_scratch_folder failed 9 of 10 times on a loaded machine):
+    the signal came while Popen forked the web viewer, its handler's KeyboardInterrupt was raised in
+    the fork's hook and dropped ("Exception ignored in _releaseLock"), and gaps view then waited for
+    a viewer that never exits. Here the signal is sent from that hook, deterministically."""
+    def run(how: str) -> str:
+        return subprocess.run([sys.executable, "-c", _SIGNAL_WHILE_FORKING, how], capture_output=True, text=True,
+                              timeout=60, cwd=REPO, env=ENV).stdout.strip()
+
+    assert run("popen") == "not interrupted None"  # the mechanism: plain Popen loses the signal
+    assert run("start_process") == "interrupted"
+
+
+# -- one name per J: the train summary and the view's log ------------------------------------------
+
+def test_train_and_the_view_name_each_J_as_info_and_report_do(tmp_path):
+    """Issue 21 gave each quantity one name ("batch J (last 10)", "evaluated J (N episodes, 95%
+    CI)") in info and the report; gaps train's summary still said "J, batch mean of the last 10
+    iterations" and "J of the final policy, N fresh episodes", and the Rerun view's log said
+    "final J" for the last batch's J (which sweep.json's final_J is not: the evaluation)."""
+    import rerun.chunk as rc
+
+    done = gaps("train", "--env", "lqr1d", "--iterations", "4", "--batch", "20", "--eval-episodes", "50",
+                "--out", str(tmp_path / "r"))
+    assert done.returncode == 0, done.stderr
+    assert "batch J (last 4): " in done.stdout and "evaluated J (50 episodes, 95% CI): " in done.stdout, done.stdout
+    assert "batch mean of the last" not in done.stdout and "fresh episodes:" not in done.stdout
+    texts = [str(row) for chunk in rc.RrdReader(tmp_path / "r.rrd").stream() if chunk.entity_path == "/log"
+             for row in chunk.to_record_batch().to_pylist()]
+    finished = [t for t in texts if "run finished" in t]
+    assert finished and "batch J (last iteration)" in finished[0] and "final J" not in finished[0], finished
