@@ -145,6 +145,9 @@ def follow(mcap: str | Path, viewer: LiveViewer, *, stream=None, poll_seconds: f
             try:
                 events = follower.poll()
             except RecordingError as e:
+                if writer is None:  # nothing was shown: no view to keep
+                    say(f"error: {e}")
+                    return 2
                 say(f"error: {e}; the view keeps what it had (Ctrl-C stops)")
                 return _hold(viewer, stop_after, t0, 2)
             if follower.records != records:  # another run at that path: a new recording, from its start

@@ -341,3 +341,17 @@ def test_train_and_the_view_name_each_J_as_info_and_report_do(tmp_path):
              for row in chunk.to_record_batch().to_pylist()]
     finished = [t for t in texts if "run finished" in t]
     assert finished and "batch J (last iteration)" in finished[0] and "final J" not in finished[0], finished
+
+
+def test_follow_of_a_file_that_is_no_record_ends_at_once(tmp_path):
+    """`gaps view notes.txt --follow --web`: "error: ... not an MCAP file; the view keeps what it had
+    (Ctrl-C stops)" -- and it kept serving an empty viewer until Ctrl-C."""
+    from recorders import rerun_live
+
+    path = tmp_path / "notes.mcap"
+    path.write_text("not a record, just text\n")
+    log = io.StringIO()
+    t0 = time.monotonic()
+    code = rerun_live.follow(path, _FakeViewer(), stream=log, poll_seconds=0.01, stop_after=20)
+    assert code == 2 and time.monotonic() - t0 < 10, log.getvalue()
+    assert "not an MCAP file" in log.getvalue() and "keeps what it had" not in log.getvalue()
