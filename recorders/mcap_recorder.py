@@ -87,6 +87,11 @@ def git_state() -> dict[str, str]:
     """Commit and dirty flag of the checkout the `gaps` package runs from, if it is one."""
     root = Path(gaps.__file__).resolve().parent.parent
     try:
+        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                             timeout=10)
+        # (a package installed into a venv inside some other repository is not that repository's checkout)
+        if top.returncode != 0 or Path(top.stdout.strip()).resolve() != root:
+            return {"git_commit": "", "git_dirty": "unknown (not a git checkout)"}
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
         if commit.returncode != 0:
             return {"git_commit": "", "git_dirty": "unknown (not a git checkout)"}

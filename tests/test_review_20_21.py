@@ -355,3 +355,27 @@ def test_follow_of_a_file_that_is_no_record_ends_at_once(tmp_path):
     code = rerun_live.follow(path, _FakeViewer(), stream=log, poll_seconds=0.01, stop_after=20)
     assert code == 2 and time.monotonic() - t0 < 10, log.getvalue()
     assert "not an MCAP file" in log.getvalue() and "keeps what it had" not in log.getvalue()
+
+
+# -- gaps --version (and every record's git_commit): the checkout the package runs from --------------
+
+def test_a_package_installed_inside_another_repository_names_no_commit(tmp_path, monkeypatch):
+    """`pip install gaps-toolkit` into a venv inside one's own project repository: `gaps --version`
+    (and every record's git_commit) named that project's commit, found by git above site-packages."""
+    import gaps
+    from recorders.mcap_recorder import git_state
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    project = tmp_path / "project"
+    site = project / ".venv" / "lib" / "site-packages"
+    (site / "gaps").mkdir(parents=True)
+    (site / "gaps" / "__init__.py").write_text("")
+    for command in (["init", "-q"], ["-c", "user.email=t@t", "-c", "user.name=t", "commit", "-q", "--allow-empty",
+                                     "-m", "theirs"]):
+        subprocess.run(["git", "-C", str(project), *command], check=True, capture_output=True)
+    monkeypatch.setattr(gaps, "__file__", str(site / "gaps" / "__init__.py"))
+    assert git_state()["git_commit"] == ""
+    monkeypatch.undo()
+    here = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert git_state()["git_commit"] == here  # the checkout itself still names its commit
