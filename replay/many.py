@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
-from .run import SERIES_COLUMNS, Run, open_run, require
+from .run import RUN_COLUMNS, SERIES_COLUMNS, Run, open_run, require
 
 # What decides a run's training but its seed: `threads` cannot change results, `eval_episodes`
 # only how precisely its final policy is measured. Runs that differ only there are one variant.
@@ -115,7 +115,7 @@ def scalars(inputs: str | os.PathLike | Iterable[str | os.PathLike], config: Ite
     `step_size`, whose name the per-iteration column has), then `Run.scalars()`'s columns.
     Needs pandas (the [analysis] extra)."""
     pd = require("pandas", "replay.scalars()")
-    asked = list(config)
+    asked = list(dict.fromkeys(config))  # (each once; env, algo and seed are columns already)
     frames, configs = [], []
     for run in open_many(inputs):
         c = asdict(run.config)
@@ -128,8 +128,9 @@ def scalars(inputs: str | os.PathLike | Iterable[str | os.PathLike], config: Ite
         given = as_inputs(inputs)
         raise NoRecords(f"no record (*.mcap) in {', '.join(str(p) for p in given)}" if given else
                         "no records given: pass record files (.mcap) and folders of records")
+    added = [name for name in asked if name not in RUN_COLUMNS]
     for frame, c, label in zip(frames, configs, settings_labels(configs)):
         frame.insert(4, "settings", label)
-        for i, name in enumerate(asked):
+        for i, name in enumerate(added):
             frame.insert(5 + i, f"config_{name}" if name in SERIES_COLUMNS else name, c[name])
     return pd.concat(frames, ignore_index=True)

@@ -379,3 +379,14 @@ def test_a_package_installed_inside_another_repository_names_no_commit(tmp_path,
     monkeypatch.undo()
     here = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert git_state()["git_commit"] == here  # the checkout itself still names its commit
+
+
+def test_scalars_takes_a_setting_that_is_a_column_already_or_named_twice(two_runs):
+    """`replay.scalars(paths, config=["seed"])` (or "env", "algo", or a setting named twice) raised
+    pandas' "ValueError: cannot insert seed, already exists"."""
+    import replay
+
+    a, b = two_runs
+    table = replay.scalars([a, b], config=["seed", "sigma", "env", "sigma", "iterations"])
+    assert list(table.columns[:7]) == ["run", "env", "algo", "seed", "settings", "sigma", "iterations"]
+    assert sorted(set(table.seed)) == [1, 2] and sorted(set(table.iterations)) == [5, 8]
