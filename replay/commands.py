@@ -413,16 +413,21 @@ def refuse_a_record(target: Path, what: str) -> None:
 
 def cmd_export(args) -> int:
     require("pandas", "gaps replay export")  # (one line now, before anything is read or written)
-    if args.parquet:
+    flag, name = ("--csv", args.csv) if args.csv is not None else ("--parquet", args.parquet)
+    if not name:  # (an empty shell variable: "" is no file name)
+        print(f"gaps replay: error: {flag} '': give the file to write, e.g. {flag} {Path(args.run).stem}."
+              f"{flag[2:]}", file=sys.stderr)
+        return 2
+    if flag == "--parquet":
         require("pyarrow", "--parquet", "; or write CSV: --csv FILE")
-    target = Path(args.csv or args.parquet)
+    target = Path(name)
     refuse_a_record(target, "a table")
     output = OutputFile.create(target, force=args.force)  # (refuses a folder, an existing file without --force)
     try:
         with open_run(args.run) as run:
             table = run.scalars()
         data = io.BytesIO()
-        if args.csv:
+        if flag == "--csv":
             data.write(table.to_csv(index=False).encode())
         else:
             table.to_parquet(data, index=False)

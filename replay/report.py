@@ -287,6 +287,8 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
     inputs = as_inputs(inputs)
     if not inputs:
         raise ReportError("nothing to report: give record files or folders")
+    if out is not None and not str(out):  # (an empty shell variable: not "the current folder")
+        raise ReportError("--out '': give the folder for the report, e.g. --out cmp")
     try:
         runs, unreadable = collect(inputs)
     except NoRecords as e:

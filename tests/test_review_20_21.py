@@ -390,3 +390,20 @@ def test_scalars_takes_a_setting_that_is_a_column_already_or_named_twice(two_run
     table = replay.scalars([a, b], config=["seed", "sigma", "env", "sigma", "iterations"])
     assert list(table.columns[:7]) == ["run", "env", "algo", "seed", "settings", "sigma", "iterations"]
     assert sorted(set(table.seed)) == [1, 2] and sorted(set(table.iterations)) == [5, 8]
+
+
+# -- an empty file name (an unset shell variable) --------------------------------------------------
+
+def test_an_empty_out_is_refused_not_taken_as_here(two_runs, tmp_path):
+    """`gaps report runs/ --out "$DIR"` with DIR unset wrote report.md, report.csv, report.json and
+    figures/ into the current folder, replacing a report.md there (gaps train and sweep refuse
+    --out ''); `gaps replay export RUN --csv ''` ended in a traceback."""
+    a, _ = two_runs
+    (tmp_path / "report.md").write_text("my own notes")
+    done = gaps("report", str(a), "--out", "", cwd=tmp_path)
+    assert done.returncode == 2 and "--out ''" in done.stderr and "Traceback" not in done.stderr
+    assert (tmp_path / "report.md").read_text() == "my own notes" and not (tmp_path / "figures").exists()
+    for flag in ("--csv", "--parquet"):
+        export = gaps("replay", "export", str(a), flag, "", cwd=tmp_path)
+        assert export.returncode == 2 and "Traceback" not in export.stderr, export.stderr
+        assert export.stderr.count("\n") == 1 and f"{flag} ''" in export.stderr
