@@ -39,7 +39,7 @@ from recorders.rerun_view import ViewError, has_display, stale_reason, to_rerun,
 
 from ._startup import is_gaps_command
 from .calibrate import NULLS
-from .commands import WRITE_ERRNOS, WRITE_FAILED, format_J, run_command
+from .commands import WRITE_ERRNOS, WRITE_FAILED, run_command
 from .rounding import ULP_BOUND
 from .run import RUN_COLUMNS, SERIES_COLUMNS
 from .resume import NothingToResume, ResumeError, prepare_resume
@@ -609,12 +609,12 @@ def _summary(result, elapsed: float) -> str:
     tail = result.J[-min(10, n):]
     lines = [
         f"done: all {n} iterations in {elapsed:.1f} s",
-        f"  batch J (last {len(tail)}): {format_J(float(tail.mean()))}   (the mean of the last batches' mean returns)",
+        f"  batch J (last {len(tail)}): {tail.mean():.5g}   (the mean of the last batches' mean returns)",
     ]
     ev = result.evaluation
     if ev is not None:  # (the names gaps replay info and gaps report give them)
-        lines.append(f"  evaluated J ({ev.episodes} episodes, 95% CI): {format_J(ev.J)} [{format_J(ev.ci95_low, ev.J)}, "
-                     f"{format_J(ev.ci95_high, ev.J)}]   (the final policy on fresh episodes)")
+        lines.append(f"  evaluated J ({ev.episodes} episodes, 95% CI): {ev.J:.5g} [{ev.ci95_low:.5g}, {ev.ci95_high:.5g}]"
+                     "   (the final policy on fresh episodes)")
     if c.env.startswith("lqr"):
         env = make_env(c.env)
         if c.algo == "gpomdp":

@@ -57,12 +57,12 @@ def test_short_training_run_prints_progress_and_summary(tmp_path):
     with replay.open(tmp_path / "r.mcap") as run:
         ev, K, c = run.evaluation, run.policy_at(iteration=30).K, run.config
     env = make_env("lqr1d")
-    printed = dict(re.findall(r"J of the (final policy, 500 fresh episodes|final policy, exact|best linear policy, "
-                              r"exact): (-?[0-9.]+)", result.stdout))
-    assert float(printed["final policy, 500 fresh episodes"]) == pytest.approx(ev.J, rel=1e-4)
+    printed = dict(re.findall(r"(evaluated J \(500 episodes, 95% CI\)|J of the final policy, exact|J of the best linear "
+                              r"policy, exact): (-?[0-9.]+)", result.stdout))
+    assert float(printed["evaluated J (500 episodes, 95% CI)"]) == pytest.approx(ev.J, rel=1e-4)
     assert ev.episodes == 500 and ev.iterations == 30
-    assert float(printed["final policy, exact"]) == pytest.approx(expected_return(env, K, c.sigma, c.horizon, c.gamma), rel=1e-4)
-    assert float(printed["best linear policy, exact"]) == pytest.approx(-14.0463, abs=1e-3)
+    assert float(printed["J of the final policy, exact"]) == pytest.approx(expected_return(env, K, c.sigma, c.horizon, c.gamma), rel=1e-4)
+    assert float(printed["J of the best linear policy, exact"]) == pytest.approx(-14.0463, abs=1e-3)
 
 
 @pytest.mark.parametrize(
