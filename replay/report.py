@@ -58,6 +58,25 @@ PAPER_TABLE1 = {
     ("halfcheetah", "gaps"): (12, 98.46, (97.86, 99.05)),
     ("ant", "gaps"): (16, 134.58, (116.07, 152.68)),
 }
+# Table 1's variants (`variant` of a row): a row's settings compared with its environment's preset
+# (gaps.config.Config.resolved). "preset": none differs; "pooled": the pooled sound split test
+# (docs/algorithm.md) with the paper's stop rule; "public-code": the settings the public research
+# code ran with (learnRL 38b0c45, ../shared/REFERENCE.md): run.py's defaults sigma = 0.1, alpha
+# = 0.1 and max_splits 10, its split search retried after every failure, its scripts' optimizer,
+# step, batch and iterations; its GPOMDP (algorithms/policy_gradient.py) builds `Adam()` without
+# the script's --lr, so it ran with Adam's default step 1e-3. Any other row is named by its settings.
+POOLED = {"split_test": "inner-product", "split_window": 10}
+_PUBLIC_GAPS = {"sigma": 0.1, "alpha": 0.1, "max_splits": 10, "expansion_retries": 1000}
+_PUBLIC_LQR_GAPS = {**_PUBLIC_GAPS, "max_splits": 5, "iterations": 500}
+_PUBLIC_GPOMDP = {"sigma": 0.1, "step_size": 0.001}
+PUBLIC_CODE = {
+    ("lqr1d", "gaps"): _PUBLIC_LQR_GAPS, ("lqr2d", "gaps"): _PUBLIC_LQR_GAPS, ("minigolf", "gaps"): _PUBLIC_GAPS,
+    ("swimmer", "gaps"): _PUBLIC_GAPS,
+    ("halfcheetah", "gaps"): {**_PUBLIC_GAPS, "batch": 200},  # Adam 1, as the preset
+    ("ant", "gaps"): {**_PUBLIC_GAPS, "batch": 200, "optimizer": "adam", "step_size": 0.1},
+    ("lqr1d", "gpomdp"): {**_PUBLIC_GPOMDP, "iterations": 500}, ("lqr2d", "gpomdp"): {**_PUBLIC_GPOMDP, "iterations": 500},
+    **{(env, "gpomdp"): _PUBLIC_GPOMDP for env in ("minigolf", "swimmer", "halfcheetah", "ant")},
+}
 STATE_RANGES_1D = {"lqr1d": (-5.0, 5.0), "minigolf": (0.0, 20.0)}  # where the start states are drawn
 ENV_ORDER = ("lqr1d", "lqr2d", "minigolf", "swimmer", "halfcheetah", "ant")
 ALGO_COLORS = {"gaps": "tab:red", "gpomdp": "tab:blue"}
@@ -72,6 +91,8 @@ CSV_COLUMNS = (
     "iterations_mean", "wall_time_mean_s", "eval_episodes", "J_star_exact", "paper_J", "paper_J_ci_low",
     "paper_J_ci_high", "paper_d", "cut_runs",
 )
+TABLE1_COLUMNS = ("env", "algo", "variant", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
+                  "paper_J", "paper_d")  # table1.csv, written with paper=True
 
 
 class ReportError(ValueError):
@@ -202,7 +223,29 @@ def collect(inputs: list[Path]) -> tuple[list[RunRecord], list[tuple[str, str]]]
 def settings_of(r: RunRecord) -> dict:
     """What decides a run's training but its seed (`threads` does not; `eval_episodes` only how
     precisely its evaluated J is measured, and a row lists those): runs that differ only there are one row."""
-    return {k: v for k, v in r.config.items() if k not in NOT_SETTINGS}
+    return settings_of_config(r.config)
+
+
+def variant_of(env: str, algo: str, settings: dict) -> str:
+    """The row's Table 1 variant: preset, pooled, public-code, or the settings that differ from the
+    preset ("sigma=0.1 step_size=0.001")."""
+    from gaps.config import Config  # noqa: PLC0415
+
+    try:
+        preset = settings_of_config(asdict(Config(env=env, algo=algo).resolved()))
+    except ValueError:  # an environment this version does not know: no preset to compare with
+        return "unknown"
+    differ = {k: settings.get(k) for k in sorted(set(preset) | set(settings)) if settings.get(k) != preset.get(k)}
+    if not differ:
+        return "preset"
+    for name, named in (("pooled", POOLED), ("public-code", PUBLIC_CODE.get((env, algo)))):
+        if differ == named:
+            return name
+    return " ".join(f"{k}={shown_value(v)}" for k, v in differ.items())
+
+
+def settings_of_config(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in NOT_SETTINGS}
 
 
 def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
@@ -239,13 +282,14 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
     order = {e: i for i, e in enumerate(ENV_ORDER)}
     rows = []
     for key, every in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
-        env, algo, _ = key
+        env, algo, settings = key
         group, cut = [r for r in every if not is_cut(r)], [r for r in every if is_cut(r)]
         J, low, high = t_interval([r.final_J for r in group])
         L, L_low, L_high = t_interval([r.J_last10 for r in group])
         params, splits = [r.params for r in group] or [math.nan], [r.splits for r in group] or [math.nan]
         row = {
-            "env": env, "algo": algo, "settings": labels[key], "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
+            "env": env, "algo": algo, "settings": labels[key], "variant": variant_of(env, algo, json.loads(settings)),
+            "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
             "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
             "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,
             "params_min": min(params), "params_max": max(params), "splits_min": min(splits), "splits_max": max(splits),
@@ -318,6 +362,8 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
     files = {folder / "report.md": markdown(result, command_line).encode(),
              folder / "report.csv": _csv_text(rows).encode(),
              folder / "report.json": _json_text(result, command_line).encode()}
+    if paper:
+        files[folder / "table1.csv"] = _csv_text(rows, TABLE1_COLUMNS).encode()
     figures_folder.mkdir(parents=True, exist_ok=True)  # (and `folder`, when it is new)
     files.update({figures_folder / name: png for name, png in images.items()})
     write_together(files)
@@ -369,13 +415,13 @@ def _clean(x):
     return x
 
 
-def _csv_text(rows: list[dict]) -> str:
+def _csv_text(rows: list[dict], columns: tuple[str, ...] = CSV_COLUMNS) -> str:
     f = io.StringIO(newline="")
     writer = csv.writer(f)
-    writer.writerow(CSV_COLUMNS)
+    writer.writerow(columns)
     for row in rows:
         values = []
-        for name in CSV_COLUMNS:
+        for name in columns:
             v = row.get(name)
             if isinstance(v, list):
                 v = " ".join(str(x) for x in v)
@@ -434,8 +480,8 @@ def markdown(r: Report, command_line: str) -> str:
         " seeds | evaluated J | 95% CI | batch J (last 10) | d | splits | iterations | wall time / run |"
     sep = "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if with_settings else "")
     if r.paper:
-        head += " paper J | paper 95% CI | paper d |"
-        sep += "---|---|---|"
+        head += " paper J | paper 95% CI | paper d | variant |"
+        sep += "---|---|---|---|"
     if any(row["J_star_exact"] is not None for row in r.rows):
         head += " exact best linear J* |"
         sep += "---|"
@@ -452,7 +498,7 @@ def markdown(r: Report, command_line: str) -> str:
                 f"{_fmt(row['iterations_mean'], 5)} | {_duration(row['wall_time_mean_s'])} |")
         if r.paper:
             line += (f" {_fmt(row['paper_J'])} | {_interval(row['paper_J_ci_low'], row['paper_J_ci_high'])} | "
-                     f"{row['paper_d'] if row['paper_d'] is not None else '—'} |")
+                     f"{row['paper_d'] if row['paper_d'] is not None else '—'} | {row['variant']} |")
         if any(x["J_star_exact"] is not None for x in r.rows):
             line += f" {_fmt(row['J_star_exact'])} |"
         lines.append(line)

@@ -1,0 +1,100 @@
+"""gaps report --paper: table1.csv, one row per (env, algo, variant), variants named from the
+records' settings against the environment's preset."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+from conftest import record_config
+
+from gaps.config import Config
+from replay.report import TABLE1_COLUMNS, report, settings_of_config, variant_of
+from replay.run import open_run
+
+
+def _variant(**settings) -> str:
+    c = Config(**settings).resolved()
+    return variant_of(c.env, c.algo, settings_of_config(asdict(c)))
+
+
+def test_variants_are_named_by_what_differs_from_the_preset():
+    assert _variant(env="halfcheetah", algo="gpomdp") == "preset"
+    assert _variant(env="halfcheetah", algo="gpomdp", seed=3, threads=2, eval_episodes=7) == "preset"
+    assert _variant(env="halfcheetah", algo="gpomdp", step_size=0.01) == "preset"  # the preset's own value, given
+    assert _variant(env="halfcheetah", algo="gpomdp", sigma=0.1, step_size=0.001) == "public-code"
+    assert _variant(env="halfcheetah", algo="gpomdp", sigma=0.1) == "sigma=0.1"
+    assert _variant(env="halfcheetah", algo="gpomdp", step_size=0.001, batch=50) == "batch=50 step_size=0.001"
+    assert _variant(env="swimmer", algo="gaps", split_test="inner-product", split_window=10) == "pooled"
+    # pooled with anything else changed is not "pooled"
+    assert _variant(env="swimmer", algo="gaps", split_test="inner-product", split_window=10, alpha=0.1) == \
+        "alpha=0.1 split_test=inner-product split_window=10"
+    assert _variant(env="ant", algo="gaps", sigma=0.1, alpha=0.1, max_splits=10, expansion_retries=1000, batch=200,
+                    optimizer="adam", step_size=0.1) == "public-code"
+    assert _variant(env="halfcheetah", algo="gaps", sigma=0.1, alpha=0.1, max_splits=10, expansion_retries=1000,
+                    batch=200) == "public-code"
+    assert _variant(env="lqr1d", algo="gaps", sigma=0.1, alpha=0.1, max_splits=5, expansion_retries=1000,
+                    iterations=500) == "public-code"
+    # the same settings on another env or algo are not its public code
+    assert _variant(env="lqr1d", algo="gpomdp", sigma=0.1, step_size=0.001) == "sigma=0.1 step_size=0.001"
+
+
+RUNS = {  # record name: (settings, expected variant)
+    "preset-0": ({"env": "lqr1d", "algo": "gpomdp", "seed": 0}, "preset"),
+    "preset-1": ({"env": "lqr1d", "algo": "gpomdp", "seed": 1}, "preset"),
+    "public-0": ({"env": "lqr1d", "algo": "gpomdp", "seed": 0, "sigma": 0.1, "step_size": 0.001, "iterations": 500},
+                 "public-code"),
+    "sigma-0": ({"env": "lqr1d", "algo": "gpomdp", "seed": 0, "sigma": 0.1, "eval_episodes": 500}, "sigma=0.1"),
+    "pooled-0": ({"env": "lqr1d", "algo": "gaps", "seed": 0, "split_test": "inner-product", "split_window": 10,
+                  "eval_episodes": 500}, "pooled"),
+}
+
+
+@pytest.fixture(scope="module")
+def table1(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("table1")
+    for name, (settings, _) in RUNS.items():
+        (folder / name).mkdir()
+        record_config(settings, folder / name / "run.mcap")
+    report(folder, paper=True, command_line="gaps report test --paper")
+    with open(folder / "table1.csv", newline="") as f:
+        lines = list(csv.reader(f))
+    return folder, lines
+
+
+def test_table1_csv_has_one_row_per_variant_with_the_records_numbers(table1):
+    folder, lines = table1
+    assert tuple(lines[0]) == TABLE1_COLUMNS
+    rows = {(r["env"], r["algo"], r["variant"]): r for r in (dict(zip(lines[0], line)) for line in lines[1:])}
+    assert set(rows) == {("lqr1d", "gpomdp", "preset"), ("lqr1d", "gpomdp", "public-code"),
+                         ("lqr1d", "gpomdp", "sigma=0.1"), ("lqr1d", "gaps", "pooled")}
+    for key in rows:  # each row's J is the mean of its own records' evaluations, read here directly
+        names = [n for n, (_, variant) in RUNS.items() if variant == key[2]]
+        evaluations = []
+        for n in names:
+            with open_run(folder / n / "run.mcap") as run:
+                evaluations.append(run.evaluation.J)
+                params, splits = run.policy_at(run.n_iterations).n_params, len(run.splits)
+        row = rows[key]
+        assert int(row["seeds"]) == len(names)
+        assert float(row["J_mean"]) == pytest.approx(np.mean(evaluations), rel=1e-12)
+        if len(names) == 1:
+            assert row["J_ci_low"] == row["J_ci_high"] == ""  # no interval over one seed
+            assert float(row["params_mean"]) == params and float(row["splits_mean"]) == splits
+        else:
+            assert float(row["J_ci_low"]) < float(row["J_mean"]) < float(row["J_ci_high"])
+    assert rows[("lqr1d", "gpomdp", "preset")]["paper_J"] == "-16.8"
+    assert rows[("lqr1d", "gpomdp", "preset")]["paper_d"] == "1"
+    assert rows[("lqr1d", "gaps", "pooled")]["paper_d"] == "10"
+    md = (folder / "report.md").read_text()
+    assert "| 1 | public-code |" in md and "| 10 | pooled |" in md  # (paper d, variant)
+
+
+def test_no_table1_csv_without_paper(table1, tmp_path):
+    folder, _ = table1
+    (tmp_path / "one").mkdir()
+    (tmp_path / "one" / "run.mcap").write_bytes((folder / "preset-0" / "run.mcap").read_bytes())
+    report(tmp_path)
+    assert (tmp_path / "report.csv").exists() and not (tmp_path / "table1.csv").exists()
