@@ -281,14 +281,17 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
     labels = dict(zip(keys, settings_labels([json.loads(k) for _, _, k in keys])))
     order = {e: i for i, e in enumerate(ENV_ORDER)}
     rows = []
-    for key, every in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2], labels[kv[0]])):
-        env, algo, settings = key
+    variants = {key: variant_of(key[0], key[1], json.loads(key[2])) for key in groups}
+    rank = {"preset": 0, "pooled": 1, "public-code": 2}  # then the other variants, by their settings
+    for key, every in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][:2],
+                                                             rank.get(variants[kv[0]], 3), labels[kv[0]])):
+        env, algo, _ = key
         group, cut = [r for r in every if not is_cut(r)], [r for r in every if is_cut(r)]
         J, low, high = t_interval([r.final_J for r in group])
         L, L_low, L_high = t_interval([r.J_last10 for r in group])
         params, splits = [r.params for r in group] or [math.nan], [r.splits for r in group] or [math.nan]
         row = {
-            "env": env, "algo": algo, "settings": labels[key], "variant": variant_of(env, algo, json.loads(settings)),
+            "env": env, "algo": algo, "settings": labels[key], "variant": variants[key],
             "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
             "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
             "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,

@@ -15,7 +15,9 @@ best batch J, one line of what the policy and its batch looked like:
   |(K_{k+1} - K_k) s| (Euclidean in action space): the effective step in what the policy does;
 * `flip` (HalfCheetah): the share of trajectories whose torso pitch |obs[1]| exceeds pi/2 at
   some step (the cheetah on its back); (Ant) the share that terminated (unhealthy) before H;
-* `|s|max`: the largest |state| component of the batch (the states are not scaled).
+* `|s|max`: the largest |state| component of the batch (the states are not scaled);
+* at the end: the mean discounted return of the flipped (Ant: terminated) trajectories against
+  the others of the same batches (the same policy).
 
 Needs records with their batches (`--record-batches all`; float32 is enough). Reads only them.
 """
@@ -51,9 +53,14 @@ def measure(run, k: int, shape: tuple[int, int]) -> dict:
     }
     if run.config.env == "halfcheetah":
         pitch = np.abs(np.asarray(batch.states, dtype=float)[:, :, 1])
-        out["flip"] = float(np.mean((pitch > np.pi / 2).any(axis=1)))
+        flipped = (pitch > np.pi / 2).any(axis=1)
     elif run.config.env == "ant":
-        out["flip"] = float(np.mean(~alive[:, -1]))
+        flipped = ~alive[:, -1]
+    else:
+        flipped = np.zeros(len(alive), dtype=bool)
+    out["flip"] = float(np.mean(flipped))
+    returns = batch.returns(run.config.gamma)
+    out["returns_flipped"], out["returns_upright"] = returns[flipped], returns[~flipped]
     return out
 
 
@@ -74,11 +81,20 @@ def describe(path: Path, every: int) -> list[str]:
         lines = [head, "  iteration      J  |K|max   |K|F  clip  mean out  |dKs|   flip  |s|max"]
         shape = gain_shape(run)
         ks = sorted({*range(0, n - 1, every), best if best < n - 1 else n - 2, n - 2})
+        measured = []
         for k in ks:
             m = measure(run, k, shape)
+            measured.append(m)
             lines.append(f"  {k:9d}{' *' if k == best else '  '}{m['J']:7.1f} {m['K_max']:6.2f} {m['K_fro']:6.2f} "
                          f"{m['clip']:5.0%} {m['mean_out']:8.0%} {m['dKs']:6.3f} {m.get('flip', float('nan')):6.0%} "
                          f"{m['s_max']:7.1f}")
+        # the same policy's trajectories, those that flipped (or, Ant, terminated) against the others
+        flipped = np.concatenate([m["returns_flipped"] for m in measured])
+        upright = np.concatenate([m["returns_upright"] for m in measured])
+        if len(flipped):
+            lines.append(f"  over these iterations' batches: {len(flipped) / (len(flipped) + len(upright)):.0%} of "
+                         f"trajectories flipped (Ant: terminated), mean return {flipped.mean():.4g} against "
+                         f"{upright.mean():.4g} for the others of the same batches")
         return lines
 
 
