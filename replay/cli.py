@@ -283,7 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", metavar="DIR", help="where the report goes (created if missing; default: the folder "
                      "when one folder is given, else a new folder beside the first input, report-<its name>"
                      "[-and-N-more])")
-    rep.add_argument("--paper", action="store_true", help="put the paper's Table 1 value and d beside each row")
+    rep.add_argument("--paper", action="store_true", help="put the paper's Table 1 value and d beside each row, name "
+                     "each row's variant (preset, pooled, public-code or the settings that differ from the preset) "
+                     "and write table1.csv beside report.csv: env, algo, variant, seeds, J and its interval, d, "
+                     "splits, paper J and d")
     _add_reproduce_parser(sub)
     _add_replay_parser(sub)
     sub.add_parser("envs", help="list the environments and their presets (appendix C)",
