@@ -19,6 +19,10 @@ best batch J, one line of what the policy and its batch looked like:
 * at the end: the mean discounted return of the flipped (Ant: terminated) trajectories against
   the others of the same batches (the same policy).
 
+`--summary`: one markdown table row per record instead (medians over every `--every`-th
+iteration, the last batch's |K|F and clipped share, the flipped share over those batches and
+the mean return of flipped / upright trajectories).
+
 Needs records with their batches (`--record-batches all`; float32 is enough). Reads only them.
 """
 
@@ -98,13 +102,40 @@ def describe(path: Path, every: int) -> list[str]:
         return lines
 
 
+def summary(path: Path, every: int) -> str:
+    """One table row per record: its settings, the final and best J, and the medians over every
+    `every`-th iteration of the per-update move |dKs|, with the last batch's figures."""
+    with replay.open(path) as run:
+        c = run.config
+        J = run.series()["J"]
+        n = run.n_iterations
+        shape = gain_shape(run)
+        measured = [measure(run, k, shape) for k in range(0, n - 1, every)]
+        last = measure(run, n - 2, shape)
+        flipped = np.concatenate([m["returns_flipped"] for m in measured])
+        upright = np.concatenate([m["returns_upright"] for m in measured])
+        best = int(np.argmax(J))
+        ev = run.evaluation.J if run.evaluation else float("nan")
+        return (f"| {path.parent.name}/{path.name} | {c.sigma:.3g} | {c.optimizer} {c.step_size:g} | {ev:.1f} | "
+                f"{J[best]:.1f} ({best}) | {J[-10:].mean():.1f} | {np.median([m['dKs'] for m in measured]):.3f} | "
+                f"{last['K_fro']:.2f} | {last['clip']:.0%} | {len(flipped) / (len(flipped) + len(upright)):.0%} | "
+                f"{flipped.mean() if len(flipped) else float('nan'):.1f} / {upright.mean():.1f} |")
+
+
+SUMMARY_HEAD = ("| record | sigma | step | final J | best batch J (iteration) | last-10 J | median |dKs| | "
+                "final |K|F | clipped (last batch) | flipped | J flipped / upright |\n|---|---|---|---|---|---|---|---|---|---|---|")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("records", nargs="+", type=Path)
     parser.add_argument("--every", type=int, default=50, help="iterations between lines (default: 50)")
+    parser.add_argument("--summary", action="store_true", help="one markdown table row per record instead")
     args = parser.parse_args()
+    if args.summary:
+        print(SUMMARY_HEAD, flush=True)
     for path in args.records:
-        print("\n".join(describe(path, args.every)), flush=True)
+        print(summary(path, args.every) if args.summary else "\n".join(describe(path, args.every)), flush=True)
 
 
 if __name__ == "__main__":
