@@ -569,7 +569,7 @@ def draw_figures(runs: list[RunRecord], rows: list[dict], paper: bool) -> dict[s
     for r in runs:
         by_env[r.env].append(r)
     for env, group in sorted(by_env.items(), key=lambda kv: ENV_ORDER.index(kv[0]) if kv[0] in ENV_ORDER else 99):
-        _learning_curves(plt, out, env, group, rows)
+        _learning_curves(plt, out, env, group, rows, paper)
         variants = {path: row["settings"] for row in rows if row["env"] == env for path in row["records"]}
         _final_partitions(plt, out, env, [r for r in group if "theta" in r.policy and not is_cut(r)], variants)
     _final_J_dots(plt, out, rows, runs, paper)
@@ -592,7 +592,14 @@ def _row_runs(row: dict, runs: list[RunRecord]) -> list[RunRecord]:
     return [r for r in runs if r.path in paths]
 
 
-def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: list[dict]) -> None:
+def _row_name(row: dict, paper: bool, sep: str) -> str:
+    """How a figure names a row beside its algorithm: with --paper its Table 1 variant, else the
+    settings in which it differs from the other rows of its (env, algo); `sep` between the parts."""
+    parts = row["variant"].split(" ") if paper else [x for x in row["settings"].split(", ") if x]
+    return sep.join(parts)
+
+
+def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: list[dict], paper: bool) -> None:
     from scipy.stats import t  # noqa: PLC0415
 
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
@@ -601,6 +608,9 @@ def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: lis
     # Rows of one algorithm with other settings (a comparison) get colours of their own.
     by_row = len({row["algo"] for row in of_env}) < len(of_env) <= LEGEND_ENTRIES
     palette = itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])
+    if not any(_row_runs(row, group) for row in of_env):  # every run of the env was cut: no curve to draw
+        plt.close(fig)
+        return
     for n_row, row in enumerate(of_env):
         algo, runs = row["algo"], _row_runs(row, group)
         if not runs:  # (every run of the row was cut)
@@ -615,9 +625,13 @@ def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: lis
         x = np.arange(length)
         c = runs[0].config
         step = f"{c['optimizer']} {c['step_size']:g}"
-        settings = f", {row['settings']}" if row["settings"] else ""
+        name = _row_name(row, paper, ", ")
         seeds = f"{len(runs)} seed{'s' if len(runs) != 1 else ''}"
-        label = f"{algo} ({seeds}; {step}{settings})" if n_row < LEGEND_ENTRIES else None
+        if paper:
+            label = f"{algo} {name} ({seeds}; {step})"
+        else:
+            label = f"{algo} ({seeds}; {step}{', ' + name if name else ''})"
+        label = label if n_row < LEGEND_ENTRIES else None
         ax.plot(x, mean, color=colour, lw=1.4, ls=next(styles[algo]), label=label)
         if len(runs) >= MIN_SEEDS_FOR_BAND:  # the band only where 3 or more seeds have the iteration
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -755,8 +769,9 @@ def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper
                 ax.scatter([i + 0.3], [row["paper_J"]], marker="*", color="gray", s=60, zorder=3,
                            label="paper" if i == 0 else None)
         if len(of_env) <= LABELLED_COLUMNS:
-            ax.set_xticks(range(len(of_env)), [row["algo"] + "".join(f"\n{x}" for x in row["settings"].split(", ") if x)
-                                               for row in of_env], fontsize=7 if any(row["settings"] for row in of_env) else None)
+            names = [_row_name(row, paper, "\n") for row in of_env]
+            ax.set_xticks(range(len(of_env)), [row["algo"] + (f"\n{n}" if n else "") for row, n in zip(of_env, names)],
+                          fontsize=7 if any(names) else None)
         else:  # too many to name: numbered in the order of report.md's table
             ax.set_xlabel(f"row of {env} in report.md's table (1-{len(of_env)}; red: gaps, blue: gpomdp)", fontsize=8)
             ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v + 1:.0f}"))

@@ -98,3 +98,30 @@ def test_no_table1_csv_without_paper(table1, tmp_path):
     (tmp_path / "one" / "run.mcap").write_bytes((folder / "preset-0" / "run.mcap").read_bytes())
     report(tmp_path)
     assert (tmp_path / "report.csv").exists() and not (tmp_path / "table1.csv").exists()
+
+
+def test_figures_name_rows_by_variant_with_paper_and_by_settings_without(table1):
+    from replay.report import _row_name  # noqa: PLC0415
+
+    folder, _ = table1
+    rows = report(folder, paper=True, out=folder / "again").rows
+    by_variant = {row["variant"]: row for row in rows}
+    assert _row_name(by_variant["public-code"], True, "\n") == "public-code"
+    assert _row_name(by_variant["sigma=0.1"], True, ", ") == "sigma=0.1"
+    # without --paper: the settings that differ between the rows of the (env, algo)
+    assert _row_name(by_variant["public-code"], False, "\n") == "iterations=500\nsigma=0.1\nstep_size=0.001"
+    assert _row_name(by_variant["pooled"], False, ", ") == ""  # the only gaps row
+
+
+def test_an_env_whose_every_run_was_cut_has_a_row_but_no_learning_figure(table1, tmp_path):
+    folder, _ = table1
+    whole = record_config({"env": "lqr2d", "algo": "gpomdp", "seed": 0, "iterations": 30}, tmp_path / "whole.mcap")
+    (tmp_path / "runs").mkdir()
+    data = whole.read_bytes()
+    (tmp_path / "runs" / "cut.mcap").write_bytes(data[: len(data) * 2 // 3])  # a run cut short
+    (tmp_path / "runs" / "preset-0.mcap").write_bytes((folder / "preset-0" / "run.mcap").read_bytes())
+    result = report(tmp_path / "runs", paper=True)
+    lqr2d = [row for row in result.rows if row["env"] == "lqr2d"]
+    assert len(lqr2d) == 1 and lqr2d[0]["seeds"] == 0 and lqr2d[0]["cut_runs"]
+    names = {p.split("/")[-1] for p in result.figures}
+    assert "learning-lqr1d.png" in names and "learning-lqr2d.png" not in names
