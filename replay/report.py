@@ -229,8 +229,6 @@ def settings_of(r: RunRecord) -> dict:
 def variant_of(env: str, algo: str, settings: dict) -> str:
     """The row's Table 1 variant: preset, pooled, public-code, or the settings that differ from the
     preset ("sigma=0.1 step_size=0.001")."""
-    from gaps.config import Config  # noqa: PLC0415
-
     try:
         preset = settings_of_config(asdict(Config(env=env, algo=algo).resolved()))
     except ValueError:  # an environment this version does not know: no preset to compare with
