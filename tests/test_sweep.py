@@ -34,10 +34,15 @@ ENVS, ALGOS, SEEDS = ["lqr1d", "minigolf"], ["gaps", "gpomdp"], [0, 1]
 NO_RERUN = RecordOptions(rerun=False)
 
 
+# How long a sweep may take before a test calls it hung: a guard, not a speed target (on 2 loaded
+# cores the killed-worker sweep below took over 240 s; alone it takes well under a minute).
+HANG_GUARD_S = 900
+
+
 def cli(*args, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run([sys.executable, "-m", "replay.cli", *args], capture_output=True, text=True, env=env,
-                          timeout=300, **kw)
+                          timeout=HANG_GUARD_S, **kw)
 
 
 def reference(config: Config, path: Path) -> Path:
@@ -496,7 +501,7 @@ def test_a_killed_worker_fails_its_run_and_the_sweep_goes_on(tmp_path):
     workers = _children(proc.pid)
     assert len(workers) == 2, workers
     os.kill(workers[0], signal.SIGKILL)  # e.g. the out-of-memory killer
-    _, err = proc.communicate(timeout=240)
+    _, err = proc.communicate(timeout=HANG_GUARD_S)
     assert proc.returncode == 1 and "Traceback" not in err, err
     assert "worker process died" in err
     doc = _assert_consistent(out)
