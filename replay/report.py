@@ -85,6 +85,7 @@ LEGEND_ENTRIES = 12  # at most this many entries in a figure's legend; the rest 
 SEEDS_DRAWN_APART = 10  # up to this many seeds: one coloured line (or panel) each; more: drawn together
 PANELS = 20  # at most this many 2-D partitions, one panel each (the lowest seeds)
 LABELLED_COLUMNS = 24  # up to this many rows of one env in the final-J figure: a labelled column each; more: numbered
+FIGURE_WIDTH = 20.0  # inches: the final-J figure's panels wrap into lines of at most this width (one env never splits)
 CSV_COLUMNS = (
     "env", "algo", "settings", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
     "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
@@ -646,8 +647,14 @@ def _learning_curves(plt, out: dict, env: str, group: list[RunRecord], rows: lis
         ax.plot([], [], " ", label=f"... and {len(of_env) - LEGEND_ENTRIES} more rows (report.md)")
     bests = sorted({row["J_star_exact"] for row in rows if row["env"] == env and row["J_star_exact"] is not None})
     if len(bests) <= 3:  # (one per sigma, H, gamma)
+        sigmas = defaultdict(set)  # which rows' noise each J* is for (it depends on sigma)
+        for row in of_env:
+            for r in _row_runs(row, group):
+                sigmas[row["J_star_exact"]].add(float(r.config["sigma"]))
         for best in bests:
-            ax.axhline(best, color="k", lw=0.9, ls="--", label=f"exact best linear J* = {best:.4g}")
+            of_best = ", ".join(f"{s:.4g}" for s in sorted(sigmas[best]))
+            ax.axhline(best, color="k", lw=0.9, ls="--",
+                       label=f"exact best linear J* = {best:.4g}" + (f" (σ = {of_best})" if of_best else ""))
     else:
         ax.axhspan(bests[0], bests[-1], color="k", alpha=0.08, lw=0,
                    label=f"exact best linear J*: {bests[0]:.4g} to {bests[-1]:.4g} ({len(bests)} settings)")
@@ -752,9 +759,20 @@ def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper
         {r["env"] for r in rows} - set(ENV_ORDER))
     widths = [max(2, sum(row["env"] == env for row in rows)) for env in envs]  # one column per row
     inches = [1.3 * w if w <= LABELLED_COLUMNS else 16.0 for w in widths]  # (many: numbered, packed)
-    fig, axes = plt.subplots(1, len(envs), figsize=(sum(inches) + 0.5, 3.8), squeeze=False,
-                             constrained_layout=True, gridspec_kw={"width_ratios": inches})
-    for ax, env in zip(axes.flat, envs):
+    lines: list[list[int]] = [[]]  # the envs' panels, wrapped into lines of at most FIGURE_WIDTH inches
+    for i, w in enumerate(inches):
+        if lines[-1] and sum(inches[j] for j in lines[-1]) + w > FIGURE_WIDTH:
+            lines.append([])
+        lines[-1].append(i)
+    width = max(sum(inches[j] for j in line) for line in lines) + 0.5
+    fig = plt.figure(figsize=(width, 3.8 * len(lines)), constrained_layout=True)
+    panels = []
+    for line, sub in zip(lines, np.atleast_1d(fig.subfigures(len(lines), 1))):
+        share = sum(inches[j] for j in line) + 0.5
+        spec = sub.add_gridspec(1, len(line) + 1, width_ratios=[inches[j] for j in line] + [max(width - share, 1e-3)])
+        panels += [sub.add_subplot(spec[0, k]) for k in range(len(line))]
+        panels[-len(line)].set_ylabel("evaluated J (final policy, fresh episodes)")
+    for ax, env in zip(panels, envs):
         of_env = [row for row in rows if row["env"] == env]
         for i, row in enumerate(of_env):
             algo = row["algo"]
@@ -776,7 +794,6 @@ def _final_J_dots(plt, out: dict, rows: list[dict], runs: list[RunRecord], paper
         ax.set_xlim(-0.6, len(of_env) - 0.4)
         ax.set_title(env, fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-    axes.flat[0].set_ylabel("evaluated J (final policy, fresh episodes)")
     fig.suptitle("evaluated J per seed (dots), mean (bar)" + (", the paper's value (star)" if paper else ""), fontsize=9)
     _save(fig, out, "final-J.png")
     plt.close(fig)

@@ -468,3 +468,28 @@ def test_view_stopped_by_sigterm_leaves_no_scratch_folder(tmp_path):
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
         process.stderr.close()
+
+
+def test_the_final_j_figure_wraps_its_panels_and_each_j_star_says_its_sigma(kept_figures, monkeypatch):
+    """Table 1's six environments made one 3,800-pixel row of panels; two dashed J* lines of one
+    environment (one per sigma) had legends that did not say which was which."""
+    monkeypatch.setattr(report_module, "FIGURE_WIDTH", 3.0)  # room for one environment per line
+    runs = [dataclasses.replace(r, path=f"{tag}/{r.env}-{seed}.mcap", seed=seed,
+                                config={**r.config, "seed": seed, "sigma": sigma})
+            for r in (read_run(SAMPLE), read_run(LQR2D))
+            for tag, sigma in (("a", 0.1), ("b", 0.5)) for seed in range(2)]
+    images = report_module.draw_figures(runs, summarize(runs, False), False)
+    assert "final-J.png" in images
+    plt = kept_figures
+    final = _figure(plt, "evaluated J per seed")
+    panels = {ax.get_title(): ax for ax in final.axes}
+    assert set(panels) == {"lqr1d", "lqr2d"}
+    final.canvas.draw()
+    below = panels["lqr2d"].get_window_extent().y1 < panels["lqr1d"].get_window_extent().y0  # (pixels, y up)
+    assert below, "the second environment's panel is beside the first, not on a line below it"
+    width, height = final.get_size_inches()
+    assert width < 3.0 + 1.0 < height
+    for env in ("lqr1d", "lqr2d"):
+        legend = [t.get_text() for t in _figure(plt, f"{env}: learning curves").axes[0].get_legend().get_texts()]
+        stars = [text for text in legend if text.startswith("exact best linear J*")]
+        assert len(stars) == 2 and {s.rsplit("(", 1)[1] for s in stars} == {"σ = 0.1)", "σ = 0.5)"}, stars
