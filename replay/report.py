@@ -90,10 +90,10 @@ CSV_COLUMNS = (
     "env", "algo", "settings", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
     "J_last10_mean", "J_last10_ci_low", "J_last10_ci_high", "params_min", "params_max", "splits_min", "splits_max",
     "iterations_mean", "wall_time_mean_s", "eval_episodes", "J_star_exact", "paper_J", "paper_J_ci_low",
-    "paper_J_ci_high", "paper_d", "cut_runs",
+    "paper_J_ci_high", "paper_d", "cut_runs", "J_seeds",
 )
 TABLE1_COLUMNS = ("env", "algo", "variant", "seeds", "J_mean", "J_ci_low", "J_ci_high", "params_mean", "splits_mean",
-                  "paper_J", "paper_d")  # table1.csv, written with paper=True
+                  "paper_J", "paper_d", "J_seeds")  # table1.csv, written with paper=True
 
 
 class ReportError(ValueError):
@@ -229,7 +229,7 @@ def settings_of(r: RunRecord) -> dict:
 
 def variant_of(env: str, algo: str, settings: dict) -> str:
     """The row's Table 1 variant: preset, pooled, public-code, or the settings that differ from the
-    preset ("sigma=0.1 step_size=0.001")."""
+    preset ("sigma=0.1 step_size=0.001"), unique per settings."""
     try:
         preset = settings_of_config(asdict(Config(env=env, algo=algo).resolved()))
     except ValueError:  # an environment this version does not know: no preset to compare with
@@ -240,7 +240,8 @@ def variant_of(env: str, algo: str, settings: dict) -> str:
     for name, named in (("pooled", POOLED), ("public-code", PUBLIC_CODE.get((env, algo)))):
         if differ == named:
             return name
-    return " ".join(f"{k}={shown_value(v)}" for k, v in differ.items())
+    # (each value in full, as given: rounded, sigma=0.31 and sigma=0.3100001 would be one name for two rows)
+    return " ".join(f"{k}={v}" for k, v in differ.items())
 
 
 def settings_of_config(config: dict) -> dict:
@@ -292,6 +293,9 @@ def summarize(runs: list[RunRecord], paper: bool) -> list[dict]:
         row = {
             "env": env, "algo": algo, "settings": labels[key], "variant": variants[key],
             "seeds": len(group), "J_mean": J, "J_ci_low": low, "J_ci_high": high,
+            # (a run with no finite evaluated J -- none recorded, or it diverged -- is one of the row's
+            # seeds but not of its J's)
+            "J_seeds": sum(r.final_J is not None and math.isfinite(r.final_J) for r in group),
             "params_mean": float(np.mean(params)), "splits_mean": float(np.mean(splits)),
             "J_last10_mean": L, "J_last10_ci_low": L_low, "J_last10_ci_high": L_high,
             "params_min": min(params), "params_max": max(params), "splits_min": min(splits), "splits_max": max(splits),
@@ -472,7 +476,8 @@ def markdown(r: Report, command_line: str) -> str:
         lines += [f"Made by `{shown(command_line)}` from the records alone (no training, no simulation).", ""]
     lines += [
         f"Evaluated J: mean over seeds of each run's recorded evaluation (`/run/evaluation`: the final policy on "
-        f"fresh episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed). Batch J: the mean "
+        f"fresh episodes of its own seed stream), with a 95% t-interval over seeds (— with one seed; seeds "
+        f"4 (J of 3): over those with an evaluation). Batch J: the mean "
         f"over seeds of the batch-mean return of each run's last {LAST} iterations. d: parameters of the final "
         f"policy (mean, min-max over seeds). Runs cut short (or interrupted) are left out of a row's numbers "
         f"and counted beside its seeds.", "",
@@ -493,7 +498,8 @@ def markdown(r: Report, command_line: str) -> str:
              if row["params_min"] != row["params_max"] else str(row["params_min"])) if row["seeds"] else "—"
         splits = (f"{_fmt(row['splits_mean'], 3)} ({row['splits_min']}-{row['splits_max']})"
                   if row["splits_min"] != row["splits_max"] else str(row["splits_min"])) if row["seeds"] else "—"
-        seeds = f"{row['seeds']} (+{row['cut_runs']} cut, left out)" if row["cut_runs"] else str(row["seeds"])
+        seeds = str(row["seeds"]) + (f" (J of {row['J_seeds']})" if row["J_seeds"] != row["seeds"] else "")
+        seeds += f" (+{row['cut_runs']} cut, left out)" if row["cut_runs"] else ""
         line = (f"| {row['env']} | {row['algo']} |" + (f" {_cell(row['settings']) or '—'} |" if with_settings else "") +
                 f" {seeds} | {_fmt(row['J_mean'])} | "
                 f"{_interval(row['J_ci_low'], row['J_ci_high'])} | {_fmt(row['J_last10_mean'])} | {d} | {splits} | "
