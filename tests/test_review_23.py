@@ -4,6 +4,9 @@ table1_markdown.py --fill and table1_diagnostics.py."""
 from __future__ import annotations
 
 import csv
+import os
+import subprocess
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -16,6 +19,8 @@ from gaps.config import Config
 from replay.report import report, settings_of_config, variant_of
 from replay.run import open_run
 
+REPO = Path(__file__).resolve().parent.parent
+STUDIES = REPO / "benchmarks" / "studies"
 
 SMALL = {"env": "lqr1d", "algo": "gpomdp", "iterations": 5, "eval_episodes": 50}
 
@@ -81,3 +86,78 @@ def test_variants_that_differ_have_different_names(tmp_path):
     report(tmp_path, paper=True)
     assert set(_table1(tmp_path)) == {("lqr1d", "gpomdp", "iterations=5 sigma=0.31"),
                                       ("lqr1d", "gpomdp", "iterations=5 sigma=0.3100001")}
+
+
+# -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
+
+DOC = ("# Table 1\r\nsome words, é, kept as they are\r\n\r\n<!-- table: begin -->\nold table\n<!-- table: end -->\r\n"
+       "between\n\n<!-- runs: begin -->\nold runs\n<!-- runs: end -->\n<!-- figures: begin -->\n"
+       "<!-- figures: end -->\ntail without a newline").encode()
+
+
+def _fill(report_dir: Path, doc: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(STUDIES / "table1_markdown.py"), str(report_dir), "--fill", str(doc)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _blocks_removed(data: bytes) -> bytes:
+    out, rest = b"", data
+    for name in (b"table", b"runs", b"figures"):
+        begin, end = b"<!-- " + name + b": begin -->", b"<!-- " + name + b": end -->"
+        head, _, rest = rest.partition(begin)
+        _, _, rest = rest.partition(end)
+        out += head + begin + end
+    return out + rest
+
+
+def test_fill_keeps_everything_outside_its_blocks_byte_for_byte(seeds_folder, tmp_path):
+    doc = tmp_path / "table1.md"
+    doc.write_bytes(DOC)
+    done = _fill(seeds_folder, doc)
+    assert done.returncode == 0, done.stderr
+    new = doc.read_bytes()
+    assert _blocks_removed(new) == _blocks_removed(DOC)
+    assert b"old table" not in new and b"| lqr1d | gpomdp |" in new and b"![final-J](figures/final-J.png)" in new
+
+
+def _refused(done: subprocess.CompletedProcess) -> str:
+    assert done.returncode != 0
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    return done.stderr
+
+
+def test_fill_never_writes_through_a_link(seeds_folder, tmp_path):
+    target = tmp_path / "real.md"
+    target.write_bytes(DOC)
+    (tmp_path / "link.md").symlink_to(target)
+    assert "link" in _refused(_fill(seeds_folder, tmp_path / "link.md"))
+    assert target.read_bytes() == DOC and (tmp_path / "link.md").is_symlink()
+
+
+@pytest.mark.parametrize("case", ["no table1.csv", "no report.md", "duplicated markers", "missing marker",
+                                  "end before begin", "no doc"])
+def test_fill_refuses_bad_input_in_one_line_and_leaves_the_doc(seeds_folder, tmp_path, case):
+    folder = tmp_path / "rep"
+    folder.mkdir()
+    for name in ("table1.csv", "report.csv", "report.md"):
+        (folder / name).write_bytes((seeds_folder / name).read_bytes())
+    doc, data = tmp_path / "table1.md", DOC
+    if case == "no table1.csv":
+        (folder / "table1.csv").unlink()
+    elif case == "no report.md":
+        (folder / "report.md").unlink()
+    elif case == "duplicated markers":
+        data = DOC + b"\n<!-- runs: begin -->\nmine\n<!-- runs: end -->\n"
+    elif case == "missing marker":
+        data = DOC.replace(b"<!-- figures: end -->", b"")
+    elif case == "end before begin":
+        data = DOC.replace(b"<!-- runs: begin -->\nold runs\n<!-- runs: end -->",
+                           b"<!-- runs: end -->\nold runs\n<!-- runs: begin -->")
+    if case != "no doc":
+        doc.write_bytes(data)
+    _refused(_fill(folder, doc))
+    if case == "no doc":
+        assert not doc.exists()
+    else:
+        assert doc.read_bytes() == data
+    assert sorted(os.listdir(tmp_path)) == (["rep"] if case == "no doc" else ["rep", "table1.md"])  # no temp file left
