@@ -16,11 +16,15 @@ from conftest import record_config
 from scipy import stats
 
 from gaps.config import Config
+from gaps.rollout import Batch
 from replay.report import report, settings_of_config, variant_of
 from replay.run import open_run
 
 REPO = Path(__file__).resolve().parent.parent
 STUDIES = REPO / "benchmarks" / "studies"
+sys.path.insert(0, str(STUDIES))
+
+import table1_diagnostics  # noqa: E402
 
 SMALL = {"env": "lqr1d", "algo": "gpomdp", "iterations": 5, "eval_episodes": 50}
 
@@ -161,3 +165,15 @@ def test_fill_refuses_bad_input_in_one_line_and_leaves_the_doc(seeds_folder, tmp
     else:
         assert doc.read_bytes() == data
     assert sorted(os.listdir(tmp_path)) == (["rep"] if case == "no doc" else ["rep", "table1.md"])  # no temp file left
+
+
+# -- benchmarks/studies/table1_diagnostics.py -----------------------------------------------------
+
+def test_the_clipped_share_counts_only_steps_that_were_taken():
+    """An Ant episode that terminated keeps drawing actions at its frozen last state; those
+    steps were never taken and are not in the share of actions outside [-1, 1]."""
+    alive = np.array([[True, True, False, False], [True, True, True, True]])
+    actions = np.where(alive, 2.0, 0.0)[:, :, None] * np.array([1.0, 0.5])  # (2, 4, 2): taken steps 1 of 2 outside
+    batch = Batch(states=np.zeros((2, 5, 3)), actions=actions, rewards=np.zeros((2, 4)), alive=alive,
+                  regions=np.zeros((2, 4), dtype=np.int64))
+    assert table1_diagnostics.outside_share(batch) == pytest.approx(0.5)

@@ -5,8 +5,8 @@
 For every record under the folders: how the run ended and why expansion stopped; the best and
 final batch J and where the best was; GPOMDP on Minigolf: the gain K over iterations (when it
 first went below 0, where every putt clips to the minimum); Gaussian policies on MuJoCo: how
-large |theta| became and what share of the last batch's actions fell outside the action box
-[-1, 1]. Reads only the records.
+large |theta| became and what share of the last batch's actions (those taken) fell outside the
+action box [-1, 1]. Reads only the records.
 """
 
 from __future__ import annotations
@@ -18,6 +18,13 @@ import gaps  # noqa: F401 - before numpy: pins its CPU-dependent kernels (gaps.c
 import numpy as np
 
 import replay
+
+
+def outside_share(batch) -> float:
+    """The share of the action components drawn at steps that were taken (`alive`) that fall
+    outside the action box [-1, 1]. (An episode that terminated, Ant's, keeps drawing actions at
+    its frozen last state until H; those were never taken.)"""
+    return float(np.mean(np.abs(np.asarray(batch.actions)[np.asarray(batch.alive, dtype=bool)]) > 1.0))
 
 
 def describe(path: Path) -> str:
@@ -44,7 +51,7 @@ def describe(path: Path) -> str:
         if c.env in ("swimmer", "halfcheetah", "ant"):
             theta = run.params_at(run.n_iterations)
             last = run.iteration(run.n_iterations - 1)
-            outside = float(np.mean(np.abs(last.batch.actions) > 1.0)) if last.batch is not None else float("nan")
+            outside = outside_share(last.batch) if last.batch is not None else float("nan")
             parts.append(f"max |theta| {np.abs(theta).max():.3g}; actions outside [-1, 1] in the last batch: "
                          f"{100 * outside:.0f}%")
         return "; ".join(parts)
