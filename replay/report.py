@@ -374,6 +374,9 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
     files.update({figures_folder / name: png for name, png in images.items()})
     write_together(files)
     _remove_stale_figures(figures_folder, set(images))
+    stale = folder / "table1.csv"  # (of an earlier --paper report: it would sit beside report.csv as if current)
+    if not paper and stale.is_file() and not stale.is_symlink():
+        stale.unlink()
     return result
 
 

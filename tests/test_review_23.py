@@ -92,6 +92,23 @@ def test_variants_that_differ_have_different_names(tmp_path):
                                       ("lqr1d", "gpomdp", "iterations=5 sigma=0.3100001")}
 
 
+def test_a_report_without_paper_leaves_no_table1_csv_of_earlier_records(seeds_folder, tmp_path):
+    """(`gaps sweep` says "next: gaps report DIR", without --paper: table1.csv stayed, of the
+    earlier records, beside the new report.csv, and table1_markdown.py read the two together.)"""
+    for name in ("s0.mcap", "s1.mcap"):
+        (tmp_path / name).write_bytes((seeds_folder / name).read_bytes())
+    report(tmp_path, paper=True)
+    assert (tmp_path / "table1.csv").is_file()
+    (tmp_path / "s2.mcap").write_bytes((seeds_folder / "s2.mcap").read_bytes())
+    report(tmp_path)
+    assert not (tmp_path / "table1.csv").exists()
+    # a link there is the user's: neither followed nor removed
+    (tmp_path / "mine.csv").write_text("mine")
+    (tmp_path / "table1.csv").symlink_to("mine.csv")
+    report(tmp_path)
+    assert (tmp_path / "table1.csv").is_symlink() and (tmp_path / "mine.csv").read_text() == "mine"
+
+
 # -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
 
 DOC = ("# Table 1\r\nsome words, é, kept as they are\r\n\r\n<!-- table: begin -->\nold table\n<!-- table: end -->\r\n"
