@@ -23,6 +23,7 @@ import json
 import math
 import os
 import platform
+import typing
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -245,7 +246,13 @@ def variant_of(env: str, algo: str, settings: dict) -> str:
 
 
 def settings_of_config(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in NOT_SETTINGS}
+    """(A float setting given as an int, Config(sigma=1) in a script, is the float: the same run as sigma=1.0.)"""
+    return {k: float(v) if k in _FLOAT_SETTINGS and type(v) is int else v
+            for k, v in config.items() if k not in NOT_SETTINGS}
+
+
+_FLOAT_SETTINGS = {name for name, hint in typing.get_type_hints(Config).items()
+                   if hint is float or float in typing.get_args(hint)}
 
 
 def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:

@@ -109,6 +109,20 @@ def test_a_report_without_paper_leaves_no_table1_csv_of_earlier_records(seeds_fo
     assert (tmp_path / "table1.csv").is_symlink() and (tmp_path / "mine.csv").read_text() == "mine"
 
 
+def test_a_setting_given_as_an_int_is_the_same_setting_as_its_float(tmp_path):
+    """Config(sigma=1) keeps the int (the CLI gives floats, a script may not): its runs were a row
+    of their own beside sigma=1.0's, with the same variant name, and a copy of one run in each was
+    not seen as the same run."""
+    a = record_config({**SMALL, "sigma": 1, "seed": 0}, tmp_path / "a.mcap")
+    record_config({**SMALL, "sigma": 1.0, "seed": 1}, tmp_path / "b.mcap")
+    (tmp_path / "copy").mkdir()
+    record_config({**SMALL, "sigma": 1.0, "seed": 0}, tmp_path / "copy" / "a.mcap")
+    result = report(tmp_path, paper=True)
+    (row,) = result.rows
+    assert row["seeds"] == 2 and row["variant"] == "iterations=5 sigma=1.0"
+    assert result.duplicates == [(str(tmp_path / "copy" / "a.mcap"), str(a))]
+
+
 # -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
 
 DOC = ("# Table 1\r\nsome words, é, kept as they are\r\n\r\n<!-- table: begin -->\nold table\n<!-- table: end -->\r\n"
