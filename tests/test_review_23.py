@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parent.parent
 STUDIES = REPO / "benchmarks" / "studies"
 sys.path.insert(0, str(STUDIES))
 
+import gpomdp_collapse  # noqa: E402
 import table1_diagnostics  # noqa: E402
 
 SMALL = {"env": "lqr1d", "algo": "gpomdp", "iterations": 5, "eval_episodes": 50}
@@ -208,3 +209,20 @@ def test_the_clipped_share_counts_only_steps_that_were_taken():
     batch = Batch(states=np.zeros((2, 5, 3)), actions=actions, rewards=np.zeros((2, 4)), alive=alive,
                   regions=np.zeros((2, 4), dtype=np.int64))
     assert table1_diagnostics.outside_share(batch) == pytest.approx(0.5)
+
+
+def test_the_collapse_study_measures_the_last_iteration_and_marks_the_best(tmp_path):
+    """(It stopped at iteration n - 2, as if the last update had no policy after it: the final
+    policy is that one. Its `--summary` called batch n - 2 the last batch, and a best J at the
+    last iteration was shown unmarked at n - 2.)"""
+    path = record_config({**SMALL, "iterations": 6}, tmp_path / "run.mcap")
+    lines = gpomdp_collapse.describe(path, every=1)
+    shown = [int(line.split()[0]) for line in lines[2:] if line.split()[0].isdigit()]
+    assert shown == list(range(6))
+    with open_run(path) as run:
+        J, batch, K = run.series()["J"], run.batch(5), run.params_at(5)
+    marked = [line for line in lines[2:] if line[11:13] == " *"]
+    assert len(marked) == 1 and int(marked[0].split()[0]) == int(np.argmax(J))
+    row = gpomdp_collapse.summary(path, every=1).split("|")
+    assert row[8].strip() == f"{np.linalg.norm(K):.2f}"  # the K that drew the last batch
+    assert row[9].strip() == f"{np.mean(np.abs(batch.actions[batch.alive]) > 1.0):.0%}"  # the last batch

@@ -85,7 +85,7 @@ def describe(path: Path, every: int) -> list[str]:
                 + (f", evaluation {run.evaluation.J:.4g}" if run.evaluation else ""))
         lines = [head, "  iteration      J  |K|max   |K|F  clip  mean out  |dKs|   flip  |s|max"]
         shape = gain_shape(run)
-        ks = sorted({*range(0, n - 1, every), best if best < n - 1 else n - 2, n - 2})
+        ks = sorted({*range(0, n, every), best, n - 1})  # (after the last update: the final policy)
         measured = []
         for k in ks:
             m = measure(run, k, shape)
@@ -111,8 +111,8 @@ def summary(path: Path, every: int) -> str:
         J = run.series()["J"]
         n = run.n_iterations
         shape = gain_shape(run)
-        measured = [measure(run, k, shape) for k in range(0, n - 1, every)]
-        last = measure(run, n - 2, shape)
+        measured = [measure(run, k, shape) for k in range(0, n, every)]
+        last = measure(run, n - 1, shape)
         flipped = np.concatenate([m["returns_flipped"] for m in measured])
         upright = np.concatenate([m["returns_upright"] for m in measured])
         best = int(np.argmax(J))
