@@ -24,7 +24,7 @@ import math
 import os
 import platform
 import typing
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -126,6 +126,7 @@ class RunRecord:
     policy: dict = field(repr=False)  # the final policy: {"low", "high", "theta"} (piecewise) or {"K"}
     git_commit: str = ""
     versions: dict = field(default_factory=dict)
+    platform: str = ""  # the record's own platform (its `numerics` line); "" for a record that names none
 
     def for_json(self) -> dict:
         d = asdict(self)
@@ -155,6 +156,7 @@ def read_run(path: Path) -> RunRecord:
             params=int(policy.n_params), splits=len(run.splits), split_iterations=run.expansions,
             wall_time_s=run.wall_time(), config=asdict(c), curve=series["J"].tolist(), policy=shape,
             git_commit=meta.get("git_commit", ""), versions=run.metadata.get("gaps.versions", {}),
+            platform=(run.platform or {}).get("numerics", ""),
         )
 
 
@@ -545,6 +547,16 @@ def markdown(r: Report, command_line: str) -> str:
             settings = f" ({row['settings']})" if row["settings"] else ""
             notes.append(f"- **Not Table 1's settings**, so its paper columns are beside other runs than the paper's: "
                          f"{row['env']} {row['algo']}{settings}: {shown(row['not_table1_settings'])}")
+    for row in r.rows:  # a row pools its seeds: say where they were not made alike
+        of_row = _row_runs(row, r.runs)
+        name = f"{row['env']} {row['algo']}" + (f" ({row['variant' if r.paper else 'settings']})"
+                                                if row["variant" if r.paper else "settings"] else "")
+        commits = sorted({x.git_commit[:12] or "unknown" for x in of_row})
+        if len(commits) > 1:
+            notes.append(f"- **Runs of different commits** in one row: {name}: "
+                         + ", ".join(f"`{shown(c)}`" for c in commits))
+        if len({x.platform for x in of_row}) > 1:
+            notes.append(f"- **Runs of different platforms** in one row: {name} (Provenance lists them)")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
     for path in missing_eval:
         notes.append(f"- No recorded evaluation (the evaluated J is missing from the table for it): `{shown(path)}`")
@@ -555,6 +567,8 @@ def markdown(r: Report, command_line: str) -> str:
     lines += ["", "## Provenance", "",
               f"- Records made by gaps-toolkit at commit(s) {', '.join(f'`{shown(c[:12])}`' for c in commits)}.",
               *[f"- Versions: {shown(', '.join(f'{k} {v}' for k, v in json.loads(v).items()))}" for v in versions[:3]],
+              *[f"- Records computed on: {shown(p or 'a platform the record does not name')} ({n} record"
+                f"{'s' if n != 1 else ''})" for p, n in sorted(Counter(x.platform for x in r.runs).items())],
               f"- Report made on {platform.node() or 'this machine'}: {platform.platform()}, "
               f"{os.cpu_count()} cores, Python {platform.python_version()}."]
     return "\n".join(lines) + "\n"

@@ -124,6 +124,23 @@ def test_a_setting_given_as_an_int_is_the_same_setting_as_its_float(tmp_path):
     assert result.duplicates == [(str(tmp_path / "copy" / "a.mcap"), str(a))]
 
 
+def test_a_row_of_runs_from_other_commits_or_platforms_is_named(seeds_folder, tmp_path):
+    """The report's provenance named the machine the report was made on, not the records'
+    platforms, and a row pooling runs of two commits or two platforms said nothing of it."""
+    from replay.report import collect, markdown, Report, summarize  # noqa: PLC0415
+
+    runs, _ = collect([seeds_folder])
+    assert len({r.platform for r in runs}) == 1 and runs[0].platform  # (the records' own `numerics` line)
+    here = markdown(Report(seeds_folder, runs, summarize(runs, True), [], [], [], True, inputs=[seeds_folder]), "")
+    assert f"- Records computed on: {runs[0].platform} (4 records)" in here
+    assert "different commits" not in here and "different platforms" not in here
+    runs[0].platform, runs[1].git_commit = "aarch64; numpy SIMD baseline NEON", "0123456789abcdef"
+    mixed = markdown(Report(seeds_folder, runs, summarize(runs, True), [], [], [], True, inputs=[seeds_folder]), "")
+    assert "- Records computed on: aarch64; numpy SIMD baseline NEON (1 record)" in mixed
+    assert "- **Runs of different commits** in one row: lqr1d gpomdp (iterations=5): `0123456789ab`" in mixed
+    assert "- **Runs of different platforms** in one row: lqr1d gpomdp (iterations=5)" in mixed
+
+
 # -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
 
 DOC = ("# Table 1\r\nsome words, é, kept as they are\r\n\r\n<!-- table: begin -->\nold table\n<!-- table: end -->\r\n"
