@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--paper", action="store_true", help="put the paper's Table 1 value and d beside each row, name "
                      "each row's variant (preset, pooled, public-code or the settings that differ from the preset) "
                      "and write table1.csv beside report.csv: env, algo, variant, seeds, J and its interval, d, "
-                     "splits, paper J and d")
+                     "splits, paper J and d, and of the seeds those with an evaluated J (J_seeds)")
     _add_reproduce_parser(sub)
     _add_replay_parser(sub)
     sub.add_parser("envs", help="list the environments and their presets (appendix C)",
