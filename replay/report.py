@@ -240,7 +240,8 @@ def variant_of(env: str, algo: str, settings: dict) -> str:
     differ = {k: settings.get(k) for k in sorted(set(preset) | set(settings)) if settings.get(k) != preset.get(k)}
     if not differ:
         return "preset"
-    for name, named in (("pooled", POOLED), ("public-code", PUBLIC_CODE.get((env, algo)))):
+    # (the pooled split test is GAPS's: a GPOMDP run given its flags is named by them, not "pooled")
+    for name, named in (("pooled", POOLED if algo == "gaps" else None), ("public-code", PUBLIC_CODE.get((env, algo)))):
         if differ == named:
             return name
     # (each value in full, as given: rounded, sigma=0.31 and sigma=0.3100001 would be one name for two rows)

@@ -93,6 +93,13 @@ def test_variants_that_differ_have_different_names(tmp_path):
                                       ("lqr1d", "gpomdp", "iterations=5 sigma=0.3100001")}
 
 
+def test_only_gaps_runs_are_the_pooled_variant():
+    """(A GPOMDP run given the pooled split test's flags, which it does not use, was named "pooled".)"""
+    assert _variant(env="lqr1d", algo="gaps", split_test="inner-product", split_window=10) == "pooled"
+    assert _variant(env="lqr1d", algo="gpomdp", split_test="inner-product", split_window=10) == \
+        "split_test=inner-product split_window=10"
+
+
 def test_a_report_without_paper_leaves_no_table1_csv_of_earlier_records(seeds_folder, tmp_path):
     """(`gaps sweep` says "next: gaps report DIR", without --paper: table1.csv stayed, of the
     earlier records, beside the new report.csv, and table1_markdown.py read the two together.)"""
