@@ -51,9 +51,9 @@ def describe(path: Path) -> str:
         if c.env in ("swimmer", "halfcheetah", "ant"):
             theta = run.params_at(run.n_iterations)
             last = run.iteration(run.n_iterations - 1)
-            outside = outside_share(last.batch) if last.batch is not None else float("nan")
-            parts.append(f"max |theta| {np.abs(theta).max():.3g}; actions outside [-1, 1] in the last batch: "
-                         f"{100 * outside:.0f}%")
+            outside = (f"{100 * outside_share(last.batch):.0f}%" if last.batch is not None
+                       else "not recorded (--record-batches searches keeps only the batches of split searches)")
+            parts.append(f"max |theta| {np.abs(theta).max():.3g}; actions outside [-1, 1] in the last batch: {outside}")
         return "; ".join(parts)
 
 
