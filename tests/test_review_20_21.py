@@ -158,7 +158,8 @@ def test_sigterm_stops_a_live_web_run_and_its_servers(tmp_path, command):
     else:
         args, record = ["sweep", "--env", "lqr1d", "--algo", "gaps", "--seeds", "0-0", "--iterations", "1000000",
                         "--workers", "1", "--out", str(tmp_path / "s")], tmp_path / "s" / "lqr1d-gaps-seed0.mcap"
-    proc = subprocess.Popen([*GAPS, *args, "--quiet", "--no-rerun", "--live-web"], cwd=REPO, env=ENV,
+    # (--record-batches none: a million full iterations are ~26 GB, which the sweep refuses on a fuller disk)
+    proc = subprocess.Popen([*GAPS, *args, "--quiet", "--no-rerun", "--live-web", "--record-batches", "none"], cwd=REPO, env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for_iterations(record, 5, timeout=120)
