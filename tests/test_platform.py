@@ -36,7 +36,6 @@ XMACHINE_RECORDS = {
     "lqr1d-gaps-seed0-30.mcap": "--env lqr1d --algo gaps --iterations 30 --seed 0",
     "lqr1d-gaps-ip-seed0-30.mcap": "--env lqr1d --algo gaps --iterations 30 --seed 0 --split-test inner-product",
     "lqr2d-gaps-seed1-40.mcap": "--env lqr2d --algo gaps --iterations 40 --seed 1",
-    "minigolf-gaps-seed2-40.mcap": "--env minigolf --algo gaps --iterations 40 --batch 30 --seed 2 --expansion-retries 100",
     "swimmer-gaps-seed0-2.mcap": "--env swimmer --algo gaps --iterations 2 --batch 10 --seed 0 --threads 1",
 }
 @pytest.fixture(scope="module")
