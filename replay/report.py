@@ -552,10 +552,10 @@ def markdown(r: Report, command_line: str) -> str:
         of_row = _row_runs(row, r.runs)
         name = f"{row['env']} {row['algo']}" + (f" ({row['variant' if r.paper else 'settings']})"
                                                 if row["variant" if r.paper else "settings"] else "")
-        commits = sorted({x.git_commit[:12] or "unknown" for x in of_row})
-        if len(commits) > 1:
+        row_commits = sorted({x.git_commit[:12] or "unknown" for x in of_row})
+        if len(row_commits) > 1:
             notes.append(f"- **Runs of different commits** in one row: {name}: "
-                         + ", ".join(f"`{shown(c)}`" for c in commits))
+                         + ", ".join(f"`{shown(c)}`" for c in row_commits))
         if len({x.platform for x in of_row}) > 1:
             notes.append(f"- **Runs of different platforms** in one row: {name} (Provenance lists them)")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
