@@ -436,7 +436,7 @@ def _clean(x):
 
 def _csv_text(rows: list[dict], columns: tuple[str, ...] = CSV_COLUMNS) -> str:
     f = io.StringIO(newline="")
-    writer = csv.writer(f)
+    writer = csv.writer(f, lineterminator="\n")  # (the csv module's default is CRLF: a committed CSV diffs badly)
     writer.writerow(columns)
     for row in rows:
         values = []

@@ -92,6 +92,13 @@ def test_table1_csv_has_one_row_per_variant_with_the_records_numbers(table1):
     assert "| 1 | public-code |" in md and "| 10 | pooled |" in md  # (paper d, variant)
 
 
+def test_the_csvs_end_lines_with_lf_not_the_csv_modules_crlf(table1):
+    folder, _ = table1  # (committed under docs/: a CRLF file diffs as one changed line per row)
+    for name in ("table1.csv", "report.csv"):
+        text = (folder / name).read_bytes()
+        assert b"\r" not in text and text.count(b"\n") == len(text.splitlines()) > 1
+
+
 def test_no_table1_csv_without_paper(table1, tmp_path):
     folder, _ = table1
     (tmp_path / "one").mkdir()
