@@ -150,8 +150,9 @@ def test_a_row_of_runs_from_other_commits_or_platforms_is_named(seeds_folder, tm
 
 # -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
 
+# (the figures' begin line ends in CRLF: a marker line of a CRLF file is a marker line)
 DOC = ("# Table 1\r\nsome words, é, kept as they are\r\n\r\n<!-- table: begin -->\nold table\n<!-- table: end -->\r\n"
-       "between\n\n<!-- runs: begin -->\nold runs\n<!-- runs: end -->\n<!-- figures: begin -->\n"
+       "between\n\n<!-- runs: begin -->\nold runs\n<!-- runs: end -->\n<!-- figures: begin -->\r\n"
        "<!-- figures: end -->\ntail without a newline").encode()
 
 

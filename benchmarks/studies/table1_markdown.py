@@ -47,10 +47,11 @@ def _fill(doc: Path, folder: Path, table: str) -> None:
     runs = md[runs_at + len("\n## Runs\n"):figures_at].strip()
     figures = re.findall(r"!\[[^\]]*\]\(figures/[^)]*\)", md[figures_at:])
     for name, block in (("table", table), ("runs", f"\n{runs}\n\n"), ("figures", "\n".join(figures) + "\n")):
-        begin, end = f"<!-- {name}: begin -->\n", f"<!-- {name}: end -->"
-        if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
-            raise Failed(f"{doc} needs one '<!-- {name}: begin -->' line and, after it, one '{end}'")
-        text = text[:text.index(begin) + len(begin)] + block + text[text.index(end):]
+        begin, end = f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
+        at = [m.end() for m in re.finditer(re.escape(begin) + r"\r?\n", text)]  # (a CRLF line is a line too)
+        if len(at) != 1 or text.count(begin) != 1 or text.count(end) != 1 or at[0] > text.index(end):
+            raise Failed(f"{doc} needs one '{begin}' line and, after it, one '{end}'")
+        text = text[:at[0]] + block + text[text.index(end):]
     out = OutputFile.replace(doc)
     try:
         out.write(text.encode())
