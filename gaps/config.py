@@ -46,6 +46,12 @@ MAX_EVAL_EPISODES = LIMITS["eval_episodes"][0]
 MAX_SIGMA = 1e150  # sigma^2 (the policy's variance, and J's noise terms) must stay finite in float64
 # Settings that cannot change what a run computes (only how fast): `gaps replay diff` reports them apart.
 RESULT_NEUTRAL = ("threads",)
+# Settings only GAPS reads (its split searches, convergence test and expansion): a GPOMDP run computes
+# the same bits whatever they are (tests/test_report_variants.py checks each), so a report does not
+# make a GPOMDP row of its own for them.
+GAPS_ONLY = ("alpha", "candidates", "min_angles", "split_test", "split_correction", "split_window", "split_ess_floor",
+             "max_splits", "expansion_retries", "axis_order", "convergence_window", "convergence_threshold",
+             "max_epoch_iterations")
 # Settings added after records of format 1 were first written, with the value that does what those
 # records did: a record holds them only when they differ from it (so a run at these values writes
 # exactly the bytes it wrote before), and a reader fills them in.

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaps.config import Config, ConfigError
+from gaps.config import GAPS_ONLY, Config, ConfigError
 from gaps.envs import make_env
 from gaps.lqr_exact import NotComputable, best_linear_policy
 from recorders.mcap_reader import RecordingError
@@ -249,9 +249,12 @@ def variant_of(env: str, algo: str, settings: dict) -> str:
 
 
 def settings_of_config(config: dict) -> dict:
-    """(A float setting given as an int, Config(sigma=1) in a script, is the float: the same run as sigma=1.0.)"""
+    """(A float setting given as an int, Config(sigma=1) in a script, is the float: the same run as sigma=1.0.
+    A GPOMDP run's GAPS-only settings, `sweep --algo gaps,gpomdp --alpha 0.1`, change nothing it computes:
+    they are not its settings, and its row is the one without them.)"""
+    ignored = set(NOT_SETTINGS) | (set(GAPS_ONLY) if config.get("algo") == "gpomdp" else set())
     return {k: float(v) if k in _FLOAT_SETTINGS and type(v) is int else v
-            for k, v in config.items() if k not in NOT_SETTINGS}
+            for k, v in config.items() if k not in ignored}
 
 
 _FLOAT_SETTINGS = {name for name, hint in typing.get_type_hints(Config).items()

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from conftest import record_config
 
-from gaps.config import Config
+from gaps.config import GAPS_ONLY, Config
+from gaps.train import train
 from replay.report import TABLE1_COLUMNS, report, settings_of_config, variant_of
 from replay.run import open_run
 
@@ -39,6 +40,29 @@ def test_variants_are_named_by_what_differs_from_the_preset():
                     iterations=500) == "public-code"
     # the same settings on another env or algo are not its public code
     assert _variant(env="lqr1d", algo="gpomdp", sigma=0.1, step_size=0.001) == "sigma=0.1 step_size=0.001"
+
+
+# a value other than the default for every GAPS-only setting
+GAPS_ONLY_VALUES = {"alpha": 0.2, "candidates": 7, "min_angles": 3, "split_test": "inner-product",
+                    "split_correction": "holm", "split_window": 5, "split_ess_floor": 0.3, "max_splits": 2,
+                    "expansion_retries": 5, "axis_order": "shuffle", "convergence_window": 3,
+                    "convergence_threshold": 100.0, "max_epoch_iterations": 4}
+
+
+def test_gaps_only_settings_change_no_bit_of_a_gpomdp_run_and_make_no_row_of_their_own():
+    assert set(GAPS_ONLY_VALUES) == set(GAPS_ONLY)
+    defaults = asdict(Config())
+    assert all(defaults[k] != v for k, v in GAPS_ONLY_VALUES.items())  # (each value is really another one)
+    base = train(Config(env="lqr2d", algo="gpomdp", iterations=12, seed=3))
+    for name, value in GAPS_ONLY_VALUES.items():
+        other = train(Config(env="lqr2d", algo="gpomdp", iterations=12, seed=3, **{name: value}))
+        assert other.J.tobytes() == base.J.tobytes(), name
+        assert other.policy.K.tobytes() == base.policy.K.tobytes(), name
+        assert _variant(env="halfcheetah", algo="gpomdp", **{name: value}) == "preset", name
+    # (for GAPS they are settings: a row of their own)
+    assert _variant(env="halfcheetah", algo="gaps", alpha=0.2) == "alpha=0.2"
+    assert _variant(env="halfcheetah", algo="gpomdp", sigma=0.1, step_size=0.001, alpha=0.1,
+                    max_splits=10) == "public-code"
 
 
 RUNS = {  # record name: (settings, expected variant)

@@ -94,10 +94,10 @@ def test_variants_that_differ_have_different_names(tmp_path):
 
 
 def test_only_gaps_runs_are_the_pooled_variant():
-    """(A GPOMDP run given the pooled split test's flags, which it does not use, was named "pooled".)"""
+    """(A GPOMDP run given the pooled split test's flags, which it does not use, was named "pooled";
+    it is the preset GPOMDP run: tests/test_report_variants.py checks that those flags change no bit of it.)"""
     assert _variant(env="lqr1d", algo="gaps", split_test="inner-product", split_window=10) == "pooled"
-    assert _variant(env="lqr1d", algo="gpomdp", split_test="inner-product", split_window=10) == \
-        "split_test=inner-product split_window=10"
+    assert _variant(env="lqr1d", algo="gpomdp", split_test="inner-product", split_window=10) == "preset"
 
 
 def test_a_report_without_paper_leaves_no_table1_csv_of_earlier_records(seeds_folder, tmp_path):
