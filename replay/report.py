@@ -125,6 +125,7 @@ class RunRecord:
     curve: list[float] = field(repr=False)  # batch-mean J per iteration
     policy: dict = field(repr=False)  # the final policy: {"low", "high", "theta"} (piecewise) or {"K"}
     git_commit: str = ""
+    git_dirty: str = ""  # "true": made from a checkout with uncommitted changes (its code is not git_commit's)
     versions: dict = field(default_factory=dict)
     platform: str = ""  # the record's own platform (its `numerics` line); "" for a record that names none
 
@@ -155,7 +156,7 @@ def read_run(path: Path) -> RunRecord:
             J_last10=float(series["J"][-LAST:].mean()) if n else float("nan"),
             params=int(policy.n_params), splits=len(run.splits), split_iterations=run.expansions,
             wall_time_s=run.wall_time(), config=asdict(c), curve=series["J"].tolist(), policy=shape,
-            git_commit=meta.get("git_commit", ""), versions=run.metadata.get("gaps.versions", {}),
+            git_commit=meta.get("git_commit", ""), git_dirty=meta.get("git_dirty", ""), versions=run.metadata.get("gaps.versions", {}),
             platform=(run.platform or {}).get("numerics", ""),
         )
 
@@ -559,6 +560,10 @@ def markdown(r: Report, command_line: str) -> str:
         if len(row_commits) > 1:
             notes.append(f"- **Runs of different commits** in one row: {name}: "
                          + ", ".join(f"`{shown(c)}`" for c in row_commits))
+        dirty = sum(x.git_dirty == "true" for x in of_row)
+        if dirty:
+            notes.append(f"- **Runs made from uncommitted changes** in one row ({dirty} of {len(of_row)}; "
+                         f"their code is not their commit's): {name}")
         if len({x.platform for x in of_row}) > 1:
             notes.append(f"- **Runs of different platforms** in one row: {name} (Provenance lists them)")
     missing_eval = [x.path for x in r.runs if x.final_J is None]
@@ -567,9 +572,12 @@ def markdown(r: Report, command_line: str) -> str:
     if notes:
         lines += ["", "## Notes", ""] + notes
     commits = sorted({(x.git_commit or "unknown") for x in r.runs})
+    dirty = Counter(x.git_commit or "unknown" for x in r.runs if x.git_dirty == "true")
     versions = sorted({json.dumps(x.versions, sort_keys=True) for x in r.runs})
     lines += ["", "## Provenance", "",
-              f"- Records made by gaps-toolkit at commit(s) {', '.join(f'`{shown(c[:12])}`' for c in commits)}.",
+              "- Records made by gaps-toolkit at commit(s) " + ", ".join(
+                  f"`{shown(c[:12])}`" + (f" ({dirty[c]} of them with uncommitted changes)" if dirty[c] else "")
+                  for c in commits) + ".",
               *[f"- Versions: {shown(', '.join(f'{k} {v}' for k, v in json.loads(v).items()))}" for v in versions[:3]],
               *[f"- Records computed on: {shown(p or 'a platform the record does not name')} ({n} record"
                 f"{'s' if n != 1 else ''})" for p, n in sorted(Counter(x.platform for x in r.runs).items())],

@@ -148,6 +148,25 @@ def test_a_row_of_runs_from_other_commits_or_platforms_is_named(seeds_folder, tm
     assert "- **Runs of different platforms** in one row: lqr1d gpomdp (iterations=5)" in mixed
 
 
+def test_runs_made_from_uncommitted_changes_are_named(seeds_folder):
+    """(The commit check read only git_commit: a run of a dirty checkout passed for its commit's code.)"""
+    from replay.report import collect, markdown, Report, summarize  # noqa: PLC0415
+
+    runs, _ = collect([seeds_folder])
+    assert {r.git_dirty for r in runs} <= {"true", "false", "unknown (not a git checkout)"}
+    for r in runs:
+        r.git_dirty = "false"
+    runs[2].git_dirty = "true"
+    text = markdown(Report(seeds_folder, runs, summarize(runs, True), [], [], [], True, inputs=[seeds_folder]), "")
+    assert "- **Runs made from uncommitted changes** in one row (1 of 4; their code is not their commit's): " \
+           "lqr1d gpomdp (iterations=5)" in text
+    assert f"`{runs[2].git_commit[:12] or 'unknown'}` (1 of them with uncommitted changes)" in text
+    for r in runs:
+        r.git_dirty = "false"
+    assert "uncommitted" not in markdown(Report(seeds_folder, runs, summarize(runs, True), [], [], [], True,
+                                                inputs=[seeds_folder]), "")
+
+
 # -- benchmarks/studies/table1_markdown.py --fill -----------------------------------------------
 
 # (the figures' begin line ends in CRLF: a marker line of a CRLF file is a marker line)
