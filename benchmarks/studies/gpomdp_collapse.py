@@ -8,9 +8,10 @@ best batch J, one line of what the policy and its batch looked like:
 * `J`: the batch-mean discounted return;
 * `|K|max`, `|K|F`: the largest entry and the Frobenius norm of the gain matrix K (a = K s + noise);
 * `clip`: the share of drawn actions outside the action box [-1, 1] (the environment clips them);
-* `mean out`: the share of *mean* actions K s outside the box: where the mean is outside, the
-  noise hardly changes the clipped action, so the return carries no signal about K there while
-  the score (a - K s) s / sigma^2 still adds its full variance to the gradient;
+* `mean out`: the share of *mean* actions K s outside the box: where a mean is outside by more
+  than sigma, at least 84% of its draws (Phi(1)) clip to the same edge, so the return carries
+  little signal about K there while the score (a - K s) s / sigma^2 still adds its full variance
+  to the gradient (just outside the edge about half the draws still land inside);
 * `|dKs|`: how far one update moved the mean action, mean over the batch's states of
   |(K_{k+1} - K_k) s| (Euclidean in action space): the effective step in what the policy does;
 * `flip` (HalfCheetah): the share of trajectories whose torso pitch |obs[1]| exceeds pi/2 at
