@@ -339,7 +339,8 @@ def preset_differences(runs: list[RunRecord]) -> str:
         preset = asdict(Config(env=c["env"], algo=c["algo"]).resolved())
     except (ConfigError, KeyError, TypeError, ValueError):
         return ""
-    values = {k: [r.config.get(k) for r in runs] for k in preset if k not in ("seed", "threads")}
+    ignored = {"seed", "threads"} | (set(GAPS_ONLY) if c["algo"] == "gpomdp" else set())  # (see settings_of_config)
+    values = {k: [r.config.get(k) for r in runs] for k in preset if k not in ignored}
     return ", ".join(f"{k}={'/'.join(sorted({shown_value(v) for v in got}))} (preset {shown_value(preset[k])})"
                      for k, got in sorted(values.items()) if any(v != preset[k] for v in got))
 

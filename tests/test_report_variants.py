@@ -49,7 +49,7 @@ GAPS_ONLY_VALUES = {"alpha": 0.2, "candidates": 7, "min_angles": 3, "split_test"
                     "convergence_threshold": 100.0, "max_epoch_iterations": 4}
 
 
-def test_gaps_only_settings_change_no_bit_of_a_gpomdp_run_and_make_no_row_of_their_own():
+def test_gaps_only_settings_change_no_bit_of_a_gpomdp_run_and_make_no_row_of_their_own(tmp_path):
     assert set(GAPS_ONLY_VALUES) == set(GAPS_ONLY)
     defaults = asdict(Config())
     assert all(defaults[k] != v for k, v in GAPS_ONLY_VALUES.items())  # (each value is really another one)
@@ -59,6 +59,16 @@ def test_gaps_only_settings_change_no_bit_of_a_gpomdp_run_and_make_no_row_of_the
         assert other.J.tobytes() == base.J.tobytes(), name
         assert other.policy.K.tobytes() == base.policy.K.tobytes(), name
         assert _variant(env="halfcheetah", algo="gpomdp", **{name: value}) == "preset", name
+    # a report puts such a run in the preset's row and says nothing of settings it does not use
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    small = {"env": "lqr1d", "algo": "gpomdp", "iterations": 1000, "eval_episodes": 20}  # (lqr1d's preset length)
+    record_config({**small, "seed": 0}, folder / "a.mcap")
+    record_config({**small, "seed": 1, "alpha": 0.2, "split_window": 5}, folder / "b.mcap")
+    result = report(folder, paper=True)
+    (row,) = result.rows
+    assert row["variant"] == "preset" and row["seeds"] == 2 and row["settings"] == ""
+    assert "alpha" not in (folder / "report.md").read_text()
     # (for GAPS they are settings: a row of their own)
     assert _variant(env="halfcheetah", algo="gaps", alpha=0.2) == "alpha=0.2"
     assert _variant(env="halfcheetah", algo="gpomdp", sigma=0.1, step_size=0.001, alpha=0.1,
