@@ -220,14 +220,15 @@ class Config:
         steps = self.batch * (horizon + 1)
         per_step = env.state_dim + env.action_dim * (env.state_dim + 2)  # states, actions, scores, terms
         window = self.split_window if self.algo == "gaps" else 1  # a pooled search holds the window's batches
+        candidates = self.candidates if self.algo == "gaps" else 0  # (GPOMDP makes no split search)
         needed = (8 * 8 * steps * per_step * window
-                  + 8 * 6 * self.candidates * self.batch * window * max(env.action_dim, 1))
+                  + 8 * 6 * candidates * self.batch * window * max(env.action_dim, 1))
         engine = getattr(env, "memory_estimate", None)  # the MuJoCo tasks' simulation state
         if engine is not None:
             needed += engine(self.batch)
         if needed > MEMORY_BUDGET:
             raise ConfigError(
-                f"batch {self.batch} x horizon {horizon} x candidates {self.candidates}"
+                f"batch {self.batch} x horizon {horizon}{f' x candidates {candidates}' if candidates else ''}"
                 f"{f' x split window {window}' if window > 1 else ''} on {self.env} needs about "
                 f"{needed / 2**30:.0f} GiB per iteration (limit {MEMORY_BUDGET / 2**30:.0f} GiB)"
             )

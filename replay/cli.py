@@ -784,7 +784,9 @@ def _report(args: argparse.Namespace) -> int:
     for path, why in result.unreadable:
         print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
     for path, kept in result.duplicates:
-        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}", file=sys.stderr)
+        unused = result.unused_differences.get(path)
+        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}"
+              + (f" (it differs only in settings GPOMDP does not use: {shown(unused)})" if unused else ""), file=sys.stderr)
     cut = sum(row["cut_runs"] for row in result.rows)
     if cut:
         print(f"gaps report: {cut} run{'s' if cut != 1 else ''} cut short or interrupted {'are' if cut != 1 else 'is'} "

@@ -22,6 +22,8 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
+from gaps.config import GAPS_ONLY
+
 from .run import RUN_COLUMNS, SERIES_COLUMNS, Run, open_run, require
 
 # What decides a run's training but its seed: `threads` cannot change results, `eval_episodes`
@@ -84,7 +86,7 @@ def shown_value(value) -> str:
 def settings_labels(configs: list[dict]) -> list[str]:
     """For each config (`asdict(Config)`: every setting), the settings in which runs of its (env, algo)
     differ, as `name=value, ...` (sorted by name; empty when they all agree)."""
-    settings = [{k: v for k, v in c.items() if k not in NOT_SETTINGS} for c in configs]
+    settings = [_settings(c) for c in configs]
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for s in settings:
         groups[(s.get("env"), s.get("algo"))].append(s)
@@ -96,7 +98,13 @@ def settings_labels(configs: list[dict]) -> list[str]:
 
 def settings_key(config: dict) -> str:
     """Runs with equal keys are the same experiment (seeds apart)."""
-    return json.dumps({k: v for k, v in config.items() if k not in NOT_SETTINGS}, sort_keys=True)
+    return json.dumps(_settings(config), sort_keys=True)
+
+
+def _settings(config: dict) -> dict:
+    """(A GPOMDP run's GAPS-only settings change no bit of it: not its settings, as in `gaps report`.)"""
+    ignored = set(NOT_SETTINGS) | (set(GAPS_ONLY) if config.get("algo") == "gpomdp" else set())
+    return {k: v for k, v in config.items() if k not in ignored}
 
 
 def open_many(inputs: str | os.PathLike | Iterable[str | os.PathLike]) -> Iterator[Run]:

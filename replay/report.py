@@ -196,6 +196,8 @@ class Report:
     paper: bool
     duplicates: list[tuple[str, str]] = field(default_factory=list)  # (path, the record kept of that run)
     inputs: list[Path] = field(default_factory=list)  # the files and folders asked for
+    # a left-out GPOMDP copy whose record has other GAPS-only settings: its path -> "alpha=0.1, not 0.05"
+    unused_differences: dict[str, str] = field(default_factory=dict)
 
     def name(self, path: str) -> str:
         """A record as the report shows it: relative to the folder asked for (or to the one that
@@ -275,6 +277,15 @@ def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, st
             kept[key] = r
     ids = {id(r) for r in kept.values()}
     return [r for r in runs if id(r) in ids], sorted(duplicates)
+
+
+def unused_differences(copy: RunRecord, kept: RunRecord) -> str:
+    """The settings a copy's record has other than the kept one's that its algorithm does not use
+    (see settings_of_config), as `alpha=0.1, not 0.05`; "" when none."""
+    return ", ".join(f"{k}={shown_value(copy.config.get(k))}, not {shown_value(kept.config.get(k))}"
+                     for k in sorted(set(copy.config) | set(kept.config))
+                     if copy.config.get(k) != kept.config.get(k) and k not in settings_of_config(copy.config)
+                     and k not in NOT_SETTINGS)
 
 
 def is_cut(r: RunRecord) -> bool:
@@ -358,6 +369,7 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
         runs, unreadable = collect(inputs)
     except NoRecords as e:
         raise ReportError(str(e)) from None
+    by_path = {r.path: r for r in runs}
     runs, duplicates = distinct(runs)
     if not runs:
         why = f"; unreadable: {unreadable[0][0]}: {unreadable[0][1]}" if unreadable else ""
@@ -377,7 +389,9 @@ def report(inputs, paper: bool = False, command_line: str = "", out: str | os.Pa
     figures_folder = _figures_folder(folder)
     images = draw_figures(runs, rows, paper)
     figures = [str(Path("figures") / name) for name in images]
-    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates, inputs)
+    unused = {p: unused_differences(by_path[p], by_path[k]) for p, k in duplicates}
+    result = Report(folder, runs, rows, unreadable, incomplete, figures, paper, duplicates, inputs,
+                    {p: d for p, d in unused.items() if d})
     # Everything is made before anything is written; then every file is written beside its
     # place and all are renamed into place together (a link there is replaced, never followed).
     files = {folder / "report.md": markdown(result, command_line).encode(),
@@ -543,7 +557,9 @@ def markdown(r: Report, command_line: str) -> str:
     for path, why in r.unreadable:
         notes.append(f"- **Unreadable, left out:** `{shown(path)}`: {shown(why)}")
     for path, kept in r.duplicates:
-        notes.append(f"- **Left out:** `{shown(path)}`: the same run (settings and seed) as `{shown(kept)}`")
+        unused = r.unused_differences.get(path)
+        notes.append(f"- **Left out:** `{shown(path)}`: the same run (settings and seed) as `{shown(kept)}`"
+                     + (f" (it differs only in settings GPOMDP does not use: {shown(unused)})" if unused else ""))
     cut = {p for row in r.rows for p in row["cut_records"]}
     for path in r.incomplete:
         what = "left out of its row's numbers, listed under Runs" if path in cut else "reported with what it has"
