@@ -95,8 +95,9 @@ def git_state() -> dict[str, str]:
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
         if commit.returncode != 0:
             return {"git_commit": "", "git_dirty": "unknown (not a git checkout)"}
-        status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True, timeout=10
+        status = subprocess.run(  # (untracked files, e.g. records written into the checkout, are not its code)
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+            timeout=10,
         )
         return {"git_commit": commit.stdout.strip(), "git_dirty": "true" if status.stdout.strip() else "false"}
     except (OSError, subprocess.SubprocessError):

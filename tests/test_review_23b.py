@@ -75,3 +75,31 @@ def test_gaps_report_says_it_on_stderr_too(copies, tmp_path, capsys):
     assert main(["report", str(copies), "--out", str(tmp_path / "cli")]) == 0
     assert (f"gaps report: left out {copies / 'sub' / 'b.mcap'}: the same run (settings and seed) as {copies / 'a.mcap'} "
             "(it differs only in settings GPOMDP does not use: alpha=0.1, not 0.05)") in capsys.readouterr().err
+
+
+def test_a_record_written_into_the_checkout_does_not_make_the_next_run_dirty(tmp_path, monkeypatch):
+    """(git_dirty counted untracked files: the records of `gaps sweep --out runs/` run from the checkout
+    (docs/experiments.md), and its sweep.json, made every later run of it "with uncommitted changes",
+    which report.md now says means "their code is not their commit's".)"""
+    import shutil
+    import subprocess
+
+    import gaps
+    from recorders.mcap_recorder import git_state
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    checkout = tmp_path / "checkout"
+    (checkout / "gaps").mkdir(parents=True)
+    (checkout / "gaps" / "__init__.py").write_text("")
+    for command in (["init", "-q"], ["add", "gaps"],
+                    ["-c", "user.email=t@t", "-c", "user.name=t", "commit", "-q", "-m", "code"]):
+        subprocess.run(["git", "-C", str(checkout), *command], check=True, capture_output=True)
+    monkeypatch.setattr(gaps, "__file__", str(checkout / "gaps" / "__init__.py"))
+    assert git_state()["git_dirty"] == "false"
+    (checkout / "runs").mkdir()
+    (checkout / "runs" / "sweep.json").write_text("{}")
+    (checkout / "runs" / "lqr1d-gaps-seed0.mcap").write_bytes(b"")
+    assert git_state()["git_dirty"] == "false"
+    (checkout / "gaps" / "__init__.py").write_text("changed = True\n")  # (a change to the code is one)
+    assert git_state()["git_dirty"] == "true"
