@@ -99,6 +99,8 @@ def git_state() -> dict[str, str]:
             ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
             timeout=10,
         )
+        if status.returncode != 0:  # (an empty answer of a failed status is no evidence of a clean tree)
+            return {"git_commit": commit.stdout.strip(), "git_dirty": "unknown (git status failed)"}
         return {"git_commit": commit.stdout.strip(), "git_dirty": "true" if status.stdout.strip() else "false"}
     except (OSError, subprocess.SubprocessError):
         return {"git_commit": "", "git_dirty": "unknown (git not available)"}

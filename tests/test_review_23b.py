@@ -77,15 +77,12 @@ def test_gaps_report_says_it_on_stderr_too(copies, tmp_path, capsys):
             "(it differs only in settings GPOMDP does not use: alpha=0.1, not 0.05)") in capsys.readouterr().err
 
 
-def test_a_record_written_into_the_checkout_does_not_make_the_next_run_dirty(tmp_path, monkeypatch):
-    """(git_dirty counted untracked files: the records of `gaps sweep --out runs/` run from the checkout
-    (docs/experiments.md), and its sweep.json, made every later run of it "with uncommitted changes",
-    which report.md now says means "their code is not their commit's".)"""
+def _git_checkout(tmp_path, monkeypatch):
+    """A committed checkout whose `gaps` package git_state() takes for its own."""
     import shutil
     import subprocess
 
     import gaps
-    from recorders.mcap_recorder import git_state
 
     if shutil.which("git") is None:
         pytest.skip("git is not installed")
@@ -96,6 +93,16 @@ def test_a_record_written_into_the_checkout_does_not_make_the_next_run_dirty(tmp
                     ["-c", "user.email=t@t", "-c", "user.name=t", "commit", "-q", "-m", "code"]):
         subprocess.run(["git", "-C", str(checkout), *command], check=True, capture_output=True)
     monkeypatch.setattr(gaps, "__file__", str(checkout / "gaps" / "__init__.py"))
+    return checkout
+
+
+def test_a_record_written_into_the_checkout_does_not_make_the_next_run_dirty(tmp_path, monkeypatch):
+    """(git_dirty counted untracked files: the records of `gaps sweep --out runs/` run from the checkout
+    (docs/experiments.md), and its sweep.json, made every later run of it "with uncommitted changes",
+    which report.md now says means "their code is not their commit's".)"""
+    from recorders.mcap_recorder import git_state
+
+    checkout = _git_checkout(tmp_path, monkeypatch)
     assert git_state()["git_dirty"] == "false"
     (checkout / "runs").mkdir()
     (checkout / "runs" / "sweep.json").write_text("{}")
@@ -103,3 +110,22 @@ def test_a_record_written_into_the_checkout_does_not_make_the_next_run_dirty(tmp
     assert git_state()["git_dirty"] == "false"
     (checkout / "gaps" / "__init__.py").write_text("changed = True\n")  # (a change to the code is one)
     assert git_state()["git_dirty"] == "true"
+
+
+def test_a_failed_git_status_is_no_clean_tree(tmp_path, monkeypatch):
+    """(A `git status` that failed printed nothing, and nothing was read as "no changes": "false".)"""
+    import subprocess
+
+    import recorders.mcap_recorder as mcap_recorder
+
+    _git_checkout(tmp_path, monkeypatch)
+    real = subprocess.run
+
+    def status_fails(args, **kwargs):
+        if "status" in args:
+            return subprocess.CompletedProcess(args, 128, "", "fatal: index file corrupt\n")
+        return real(args, **kwargs)
+
+    monkeypatch.setattr(mcap_recorder.subprocess, "run", status_fails)
+    state = mcap_recorder.git_state()
+    assert state["git_commit"] and state["git_dirty"] == "unknown (git status failed)"
