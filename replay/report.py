@@ -266,10 +266,11 @@ _FLOAT_SETTINGS = {name for name, hint in typing.get_type_hints(Config).items()
 
 def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, str]]]:
     """One record per run (settings and seed): of copies the one with the most iterations is kept,
-    then the one nearest the top of the folder."""
+    then the one whose evaluation has the most episodes (eval_episodes is not a setting: the same
+    training, its J measured more precisely), then the one nearest the top of the folder."""
     kept: dict[str, RunRecord] = {}
     duplicates = []
-    for r in sorted(runs, key=lambda r: (-r.iterations, len(Path(r.path).parts), r.path)):
+    for r in sorted(runs, key=lambda r: (-r.iterations, -(r.eval_episodes or 0), len(Path(r.path).parts), r.path)):
         key = json.dumps({**settings_of(r), "seed": r.seed}, sort_keys=True)
         if key in kept:
             duplicates.append((r.path, kept[key].path))

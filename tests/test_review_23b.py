@@ -129,3 +129,16 @@ def test_a_failed_git_status_is_no_clean_tree(tmp_path, monkeypatch):
     monkeypatch.setattr(mcap_recorder.subprocess, "run", status_fails)
     state = mcap_recorder.git_state()
     assert state["git_commit"] and state["git_dirty"] == "unknown (git status failed)"
+
+
+def test_of_two_copies_the_one_with_the_larger_evaluation_is_kept(tmp_path):
+    """(Copies that differ only in eval_episodes are one run; the kept one was the one nearest the
+    top of the folder, whatever its evaluation: a 20-episode J could stand for a 2000-episode one.)"""
+    small = {"env": "lqr1d", "algo": "gpomdp", "iterations": 5, "seed": 0}
+    (tmp_path / "deeper").mkdir()
+    record_config({**small, "eval_episodes": 20}, tmp_path / "a.mcap")
+    record_config({**small, "eval_episodes": 2000}, tmp_path / "deeper" / "a.mcap")
+    result = report(tmp_path)
+    (row,) = result.rows
+    assert row["eval_episodes"] == [2000]
+    assert result.duplicates == [(str(tmp_path / "a.mcap"), str(tmp_path / "deeper" / "a.mcap"))]
