@@ -52,6 +52,11 @@ RESULT_NEUTRAL = ("threads",)
 GAPS_ONLY = ("alpha", "candidates", "min_angles", "split_test", "split_correction", "split_window", "split_ess_floor",
              "max_splits", "expansion_retries", "axis_order", "convergence_window", "convergence_threshold",
              "max_epoch_iterations")
+
+
+def unused_settings(algo: str) -> tuple[str, ...]:
+    """The settings a run of `algo` does not read (GPOMDP: GAPS_ONLY): not its settings in a report."""
+    return GAPS_ONLY if algo == "gpomdp" else ()
 # Settings added after records of format 1 were first written, with the value that does what those
 # records did: a record holds them only when they differ from it (so a run at these values writes
 # exactly the bytes it wrote before), and a reader fills them in.

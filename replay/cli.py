@@ -44,7 +44,7 @@ from .rounding import ULP_BOUND
 from .run import RUN_COLUMNS, SERIES_COLUMNS
 from .resume import NothingToResume, ResumeError, prepare_resume
 from .report import ENV_ORDER as TABLE1_ENVS
-from .report import ReportError, report, shown
+from .report import ReportError, left_out_copy, report, shown
 from .sweep import (EXECUTORS, SWEEP_FILE, RecordOptions, SweepError, SweepWriteError, parse_list, parse_out, parse_seeds,
                     plan, sweep)
 
@@ -784,9 +784,7 @@ def _report(args: argparse.Namespace) -> int:
     for path, why in result.unreadable:
         print(f"gaps report: left out {shown(path)}: {shown(why)}", file=sys.stderr)
     for path, kept in result.duplicates:
-        unused = result.unused_differences.get(path)
-        print(f"gaps report: left out {shown(path)}: the same run (settings and seed) as {shown(kept)}"
-              + (f" (it differs only in settings GPOMDP does not use: {shown(unused)})" if unused else ""), file=sys.stderr)
+        print(f"gaps report: left out {left_out_copy(result, path, kept)}", file=sys.stderr)
     cut = sum(row["cut_runs"] for row in result.rows)
     if cut:
         print(f"gaps report: {cut} run{'s' if cut != 1 else ''} cut short or interrupted {'are' if cut != 1 else 'is'} "

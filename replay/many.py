@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
-from gaps.config import GAPS_ONLY
+from gaps.config import unused_settings
 
 from .run import RUN_COLUMNS, SERIES_COLUMNS, Run, open_run, require
 
@@ -103,7 +103,7 @@ def settings_key(config: dict) -> str:
 
 def _settings(config: dict) -> dict:
     """(A GPOMDP run's GAPS-only settings change no bit of it: not its settings, as in `gaps report`.)"""
-    ignored = set(NOT_SETTINGS) | (set(GAPS_ONLY) if config.get("algo") == "gpomdp" else set())
+    ignored = {*NOT_SETTINGS, *unused_settings(config.get("algo"))}
     return {k: v for k, v in config.items() if k not in ignored}
 
 

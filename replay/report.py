@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaps.config import GAPS_ONLY, Config, ConfigError
+from gaps.config import Config, ConfigError, unused_settings
 from gaps.envs import make_env
 from gaps.lqr_exact import NotComputable, best_linear_policy
 from recorders.mcap_reader import RecordingError
@@ -255,7 +255,7 @@ def settings_of_config(config: dict) -> dict:
     """(A float setting given as an int, Config(sigma=1) in a script, is the float: the same run as sigma=1.0.
     A GPOMDP run's GAPS-only settings, `sweep --algo gaps,gpomdp --alpha 0.1`, change nothing it computes:
     they are not its settings, and its row is the one without them.)"""
-    ignored = set(NOT_SETTINGS) | (set(GAPS_ONLY) if config.get("algo") == "gpomdp" else set())
+    ignored = {*NOT_SETTINGS, *unused_settings(config.get("algo"))}
     return {k: float(v) if k in _FLOAT_SETTINGS and type(v) is int else v
             for k, v in config.items() if k not in ignored}
 
@@ -278,6 +278,13 @@ def distinct(runs: list[RunRecord]) -> tuple[list[RunRecord], list[tuple[str, st
             kept[key] = r
     ids = {id(r) for r in kept.values()}
     return [r for r in runs if id(r) in ids], sorted(duplicates)
+
+
+def left_out_copy(r: Report, path: str, kept: str, quote=lambda x: x) -> str:
+    """Why a copy was left out, as report.md's Notes and `gaps report`'s stderr say it."""
+    unused = r.unused_differences.get(path)
+    return (f"{quote(shown(path))}: the same run (settings and seed) as {quote(shown(kept))}"
+            + (f" (it differs only in settings GPOMDP does not use: {shown(unused)})" if unused else ""))
 
 
 def unused_differences(copy: RunRecord, kept: RunRecord) -> str:
@@ -351,7 +358,7 @@ def preset_differences(runs: list[RunRecord]) -> str:
         preset = asdict(Config(env=c["env"], algo=c["algo"]).resolved())
     except (ConfigError, KeyError, TypeError, ValueError):
         return ""
-    ignored = {"seed", "threads"} | (set(GAPS_ONLY) if c["algo"] == "gpomdp" else set())  # (see settings_of_config)
+    ignored = {"seed", "threads", *unused_settings(c["algo"])}
     values = {k: [r.config.get(k) for r in runs] for k in preset if k not in ignored}
     return ", ".join(f"{k}={'/'.join(sorted({shown_value(v) for v in got}))} (preset {shown_value(preset[k])})"
                      for k, got in sorted(values.items()) if any(v != preset[k] for v in got))
@@ -558,9 +565,7 @@ def markdown(r: Report, command_line: str) -> str:
     for path, why in r.unreadable:
         notes.append(f"- **Unreadable, left out:** `{shown(path)}`: {shown(why)}")
     for path, kept in r.duplicates:
-        unused = r.unused_differences.get(path)
-        notes.append(f"- **Left out:** `{shown(path)}`: the same run (settings and seed) as `{shown(kept)}`"
-                     + (f" (it differs only in settings GPOMDP does not use: {shown(unused)})" if unused else ""))
+        notes.append(f"- **Left out:** {left_out_copy(r, path, kept, lambda x: f'`{x}`')}")
     cut = {p for row in r.rows for p in row["cut_records"]}
     for path in r.incomplete:
         what = "left out of its row's numbers, listed under Runs" if path in cut else "reported with what it has"
